@@ -16,13 +16,13 @@ loop.
 import numpy as np
 from numba import njit, prange
 
-from .forces import chunk_sum, frictional_chunks, frictionless_chunks
+from .forces import FAST, frictional_chunks, frictionless_chunks
 
 CONTINUE = 0
 REBUILD = 1
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, parallel=True, error_model="numpy", fastmath=FAST)
 def _close_and_open(
     bounds,
     buffer,
@@ -50,46 +50,81 @@ def _close_and_open(
     ``force`` and ``torque`` are written only when no step opens, i.e. when the caller is
     about to read them. Returns the largest displacement (m) since the list was built.
     """
+    # The kicks a step skips are multiplications by 1 and additions of 0 * F, exact for
+    # finite forces: every combination of close/open runs the same branch-free arithmetic,
+    # so that a run resumed between two steps reproduces the uninterrupted one bit for bit.
     half = 0.5 * dt
+    closing = 1.0 if close else 0.0
+    opening = 1.0 if open_next else 0.0
+    close_factor = shrink if close else 1.0
+    open_factor = keep if open_next else 1.0
     n_chunks = bounds.shape[0] - 1
-    rotate = angular_velocity.shape[0] > 0
     d2 = np.zeros(n_chunks)
     inv = 1.0 / new_box
     for c in prange(n_chunks):
-        m = 0.0
-        for ii in range(bounds[c], bounds[c + 1]):
-            i = np.uint64(ii)  # unsigned: no negative-index wraparound on each access
-            s = 0.0
-            for a in range(3):
-                f = chunk_sum(bounds, buffer, i, a)
-                v = velocity[i, a]
-                if close:
-                    v = (v + half * f * inv_mass[i]) * shrink
-                if open_next:
-                    v = v * keep + half * f * inv_mass[i]
-                    # not wrapped: the neighbour list's image codes hold until the next build
+        lo = np.uint64(bounds[c])
+        hi = np.uint64(bounds[c + 1])
+        f = _chunk_total(buffer, c, lo, hi, force)
+        if open_next:
+            m = 0.0
+            for i in range(lo, hi):  # unsigned: no negative-index wraparound
+                h = half * inv_mass[i]
+                s = 0.0
+                for a in range(3):
+                    v = _kick(
+                        velocity[i, a], h * f[i, a], closing, opening, close_factor, open_factor
+                    )
+                    velocity[i, a] = v
+                    # not wrapped: the neighbour list's image codes hold until the next
+                    # build, so the reduced displacement has no periodic jumps to remove
                     x = (position[i, a] + v * dt) * scale
                     position[i, a] = x
                     d = x * inv - reference_reduced[i, a]
-                    d -= np.rint(d)
                     s += d * d
-                else:
-                    force[i, a] = f
-                velocity[i, a] = v
-                if rotate:
-                    t = chunk_sum(bounds, torque_buffer, i, a)
+                m = max(m, s)
+            d2[c] = m
+        else:
+            for i in range(lo, hi):
+                h = half * inv_mass[i]
+                for a in range(3):
+                    velocity[i, a] = _kick(
+                        velocity[i, a], h * f[i, a], closing, opening, close_factor, open_factor
+                    )
+                    force[i, a] = f[i, a]
+        if angular_velocity.shape[0] > 0:
+            t = _chunk_total(torque_buffer, c, lo, hi, torque)
+            for i in range(lo, hi):
+                h = half * inv_inertia[i]
+                for a in range(3):
                     w = angular_velocity[i, a]
-                    if close:
-                        w += half * t * inv_inertia[i]
-                    if open_next:
-                        w += half * t * inv_inertia[i]
-                    else:
-                        torque[i, a] = t
-                    angular_velocity[i, a] = w
-            if s > m:
-                m = s
-        d2[c] = m
+                    angular_velocity[i, a] = (w + closing * (h * t[i, a])) + opening * (h * t[i, a])
+                    if not open_next:
+                        torque[i, a] = t[i, a]
     return np.sqrt(d2.max()) * new_box
+
+
+@njit(cache=True, error_model="numpy", fastmath=FAST)
+def _kick(v, dv, closing, opening, close_factor, open_factor):
+    """Closing half kick and damping, then opening damping and half kick, of one component."""
+    return ((v + closing * dv) * close_factor) * open_factor + opening * dv
+
+
+@njit(cache=True, error_model="numpy", fastmath=FAST)
+def _chunk_total(buffer, c, lo, hi, out):
+    """Rows [lo, hi) of chunk c summed over the buffers that hold them (chunks 0..c).
+
+    Chunk 0's rows are in buffer 0 alone and are read in place; the others are summed in
+    chunk order into ``out`` (stale scratch until a closing step writes it).
+    """
+    if c == 0:
+        return buffer[0]
+    for i in range(lo, hi):
+        for a in range(3):
+            x = buffer[0, i, a]
+            for b in range(1, c + 1):
+                x += buffer[b, i, a]
+            out[i, a] = x
+    return out
 
 
 @njit(cache=True)
