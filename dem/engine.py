@@ -146,7 +146,9 @@ class Engine:
         """Wrap the positions into the box and rebuild the neighbour list, keeping the springs."""
         s = self.state
         wrap_into_box(s.position, s.box_length)
-        start, index, image = build_half_list(s.position, s.radius, s.box_length, self.skin)
+        start, index, image = build_half_list(
+            s.position, s.radius, s.box_length, self.skin, self.frictional
+        )
         if self.frictional:
             self._spring = carry_springs(self._start, self._index, self._spring, start, index)
         self._start, self._index, self._image = start, index, image

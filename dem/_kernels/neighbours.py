@@ -29,12 +29,13 @@ def cell_order(position, box_length, cell_size):
 
 
 @njit(cache=True)
-def build_half_list(position, radius, box_length, skin):
+def build_half_list(position, radius, box_length, skin, sort_rows=True):
     """Pairs i < j with |x_i - x_j| < R_i + R_j + skin under the minimum image.
 
     Positions must lie in [0, box_length). Returns CSR arrays ``(start, index, image)``:
     the neighbours of i are ``index[start[i]:start[i+1]]``, each row sorted increasingly
-    so that the tangential springs of two successive lists can be merged in one pass;
+    if ``sort_rows`` (so that the tangential springs of two successive lists can be merged
+    in one pass: a frictionless scene has none and skips the sort);
     ``image[k]`` codes the periodic image through which the pair touches (see
     :func:`image_shifts`), so that the force loops need no rounding until the next build.
     """
@@ -63,23 +64,8 @@ def build_half_list(position, radius, box_length, skin):
                     m += 1
             start[i + 1] = m
     else:
-        inv_cell = n_cells / box_length
-        head = -np.ones(n_cells * n_cells * n_cells, np.int64)
-        occupancy = np.zeros(n_cells * n_cells * n_cells, np.int64)
-        nxt = np.empty(n, np.int64)
-        cell = np.empty((n, 3), np.int64)
-        for i in range(n - 1, -1, -1):
-            cx = _cell_of(position[i, 0], inv_cell, n_cells)
-            cy = _cell_of(position[i, 1], inv_cell, n_cells)
-            cz = _cell_of(position[i, 2], inv_cell, n_cells)
-            cell[i, 0] = cx
-            cell[i, 1] = cy
-            cell[i, 2] = cz
-            c = (cz * n_cells + cy) * n_cells + cx
-            nxt[i] = head[c]
-            head[c] = i
-            occupancy[c] += 1
-        most = 27 * occupancy.max()  # bound on one row: grow once per row, not per pair
+        members, cell_start, cell, packed = _sort_into_cells(position, radius, n_cells, box_length)
+        most = 27 * np.diff(cell_start).max()  # bound on one row: grow once per row
         for i in range(n):
             if m + most > cap:
                 cap = 2 * cap + most
@@ -87,32 +73,57 @@ def build_half_list(position, radius, box_length, skin):
                 image = _grow(image, cap)
             xi, yi, zi = position[i, 0], position[i, 1], position[i, 2]
             ri = radius[i] + skin
+            cx = cell[i, 0]
             for oz in range(-1, 2):
                 cz, sz = _wrap_cell(cell[i, 2] + oz, n_cells)
                 for oy in range(-1, 2):
                     cy, sy = _wrap_cell(cell[i, 1] + oy, n_cells)
-                    for ox in range(-1, 2):
-                        cx, sx = _wrap_cell(cell[i, 0] + ox, n_cells)
-                        # a cell reached across a face holds images shifted by one box
-                        code = (sx + 1) * 9 + (sy + 1) * 3 + (sz + 1)
-                        xs = xi + sx * box_length
-                        ys = yi + sy * box_length
-                        zs = zi + sz * box_length
-                        j = head[(cz * n_cells + cy) * n_cells + cx]
-                        while j >= 0:
-                            if j > i:
-                                dx = xs - position[j, 0]
-                                dy = ys - position[j, 1]
-                                dz = zs - position[j, 2]
-                                cut = ri + radius[j]
-                                if dx * dx + dy * dy + dz * dz < cut * cut:
-                                    index[m] = j
-                                    image[m] = code
-                                    m += 1
-                            j = nxt[j]
+                    # The three cells along x are one run of members unless the stencil
+                    # crosses the x face: then the run of two inner cells plus the
+                    # wrapped one, whose images are shifted by one box. Long runs mean
+                    # fewer mispredicted loop exits, the cost of this loop.
+                    row = (cz * n_cells + cy) * n_cells
+                    lo = max(cx - 1, 0)
+                    hi = min(cx + 1, n_cells - 1)
+                    code = 9 + (sy + 1) * 3 + (sz + 1)
+                    ys = yi + sy * box_length
+                    zs = zi + sz * box_length
+                    m = _scan(
+                        cell_start[row + lo],
+                        cell_start[row + hi + 1],
+                        members,
+                        packed,
+                        xi,
+                        ys,
+                        zs,
+                        ri,
+                        i,
+                        code,
+                        index,
+                        image,
+                        m,
+                    )
+                    if cx == 0 or cx == n_cells - 1:
+                        sx = 1 if cx == 0 else -1
+                        far = row + (n_cells - 1 if cx == 0 else 0)
+                        m = _scan(
+                            cell_start[far],
+                            cell_start[far + 1],
+                            members,
+                            packed,
+                            xi + sx * box_length,
+                            ys,
+                            zs,
+                            ri,
+                            i,
+                            code + 9 * sx,
+                            index,
+                            image,
+                            m,
+                        )
             start[i + 1] = m
-            # rows are short (a dozen entries): insertion sort
-            for a in range(start[i] + 1, m):
+            # rows are short (a few entries): insertion sort
+            for a in range(start[i] + 1, m if sort_rows else 0):
                 v = index[a]
                 w = image[a]
                 b = a - 1
@@ -123,6 +134,64 @@ def build_half_list(position, radius, box_length, skin):
                 index[b + 1] = v
                 image[b + 1] = w
     return start, index[:m].copy(), image[:m].copy()
+
+
+@njit(cache=True)
+def _scan(first, last, members, packed, xs, ys, zs, ri, i, code, index, image, m):
+    """Append the members[first:last] j > i within reach of the image (xs, ys, zs) of i.
+
+    Every candidate is written and kept by advancing m: no unpredictable branch per
+    candidate. Returns the new count m.
+    """
+    # unsigned indices spare numba's negative-index wraparound on every access
+    u = np.uint64(m)
+    for t in range(first, last):
+        s = np.uint64(t)
+        j = members[s]
+        dx = xs - packed[s, 0]
+        dy = ys - packed[s, 1]
+        dz = zs - packed[s, 2]
+        cut = ri + packed[s, 3]
+        index[u] = j
+        image[u] = code
+        u += np.uint64((j > i) & (dx * dx + dy * dy + dz * dz < cut * cut))
+    m = np.int64(u)
+    return m
+
+
+@njit(cache=True)
+def _sort_into_cells(position, radius, n_cells, box_length):
+    """Counting sort of the particles by cell.
+
+    Returns ``members`` (particle indices, cell by cell, increasing within a cell),
+    ``cell_start`` (members of cell c are ``members[cell_start[c]:cell_start[c+1]]``),
+    ``cell`` (N, 3) cell coordinates of each particle and ``packed`` (N, 4): x, y, z, R
+    of ``members`` in the same order, so that a cell's candidates are read contiguously.
+    """
+    n = position.shape[0]
+    inv_cell = n_cells / box_length
+    total = n_cells * n_cells * n_cells
+    cell = np.empty((n, 3), np.int64)
+    flat = np.empty(n, np.int64)
+    cell_start = np.zeros(total + 1, np.int64)
+    for i in range(n):
+        for a in range(3):
+            cell[i, a] = _cell_of(position[i, a], inv_cell, n_cells)
+        flat[i] = (cell[i, 2] * n_cells + cell[i, 1]) * n_cells + cell[i, 0]
+        cell_start[flat[i] + 1] += 1
+    for c in range(total):
+        cell_start[c + 1] += cell_start[c]
+    cursor = cell_start[:-1].copy()
+    members = np.empty(n, np.int64)
+    packed = np.empty((n, 4))
+    for i in range(n):
+        s = cursor[flat[i]]
+        cursor[flat[i]] += 1
+        members[s] = i
+        for a in range(3):
+            packed[s, a] = position[i, a]
+        packed[s, 3] = radius[i]
+    return members, cell_start, cell, packed
 
 
 @njit(cache=True)

@@ -1,0 +1,47 @@
+"""The cell-list neighbour list against a brute-force minimum-image search."""
+
+import numpy as np
+import pytest
+
+from dem._kernels.neighbours import build_half_list, image_shifts
+
+
+def brute_force_pairs(position, radius, box, skin):
+    """{(i, j): image code} of all pairs i < j within R_i + R_j + skin (minimum image)."""
+    d = position[:, None, :] - position[None, :, :]
+    shift = -np.rint(d / box)
+    d += box * shift
+    cut = radius[:, None] + radius[None, :] + skin
+    i, j = np.nonzero(np.triu(np.einsum("ija,ija->ij", d, d) < cut**2, k=1))
+    s = shift[i, j].astype(int) + 1
+    return {(a, b): c for a, b, c in zip(i, j, s[:, 0] * 9 + s[:, 1] * 3 + s[:, 2])}
+
+
+def listed_pairs(start, index, image):
+    rows = np.repeat(np.arange(len(start) - 1), np.diff(start))
+    return {(a, b): c for a, b, c in zip(rows, index.astype(int), image.astype(int))}
+
+
+@pytest.mark.parametrize("box", [3.0, 5.0, 7.0, 12.0])  # 1, 2, 3 and 5 cells per side
+@pytest.mark.parametrize("sort_rows", [True, False])
+def test_list_is_the_brute_force_set_with_its_images(box, sort_rows):
+    rng = np.random.default_rng(int(box * 10))
+    n = 400
+    radius = rng.uniform(0.5, 1.0, n)
+    position = rng.uniform(0.0, box, (n, 3))
+    # particles on the faces and corners, where the periodic images are decided
+    edge = np.nextafter(box, 0.0)
+    position[:8] = np.array([[0.0, 0.0, 0.0], [edge, 0.0, edge]] * 4)
+    position[8:16, 1] = edge
+    skin = 0.15
+    start, index, image = build_half_list(position, radius, box, skin, sort_rows)
+    expected = brute_force_pairs(position, radius, box, skin)
+    assert listed_pairs(start, index, image) == expected
+    assert np.all(np.diff(start) >= 0) and start[-1] == len(index)
+    if sort_rows:
+        for i in range(n):
+            assert np.all(np.diff(index[start[i] : start[i + 1]].astype(int)) > 0)
+    # the image code turns x_i - x_j into the minimum-image branch vector
+    rows = np.repeat(np.arange(n), np.diff(start))
+    branch = position[rows] - position[index] + image_shifts(box)[image]
+    assert np.all(np.abs(branch) <= box / 2 + 1e-12)
