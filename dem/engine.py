@@ -17,7 +17,11 @@ from ._kernels.integrate import REBUILD, advance
 from ._kernels.neighbours import build_half_list, carry_springs, wrap_into_box
 from .laws import ContactLaw
 
+# stand-ins for the rotational arrays of a frictionless scene, contiguous like the real
+# ones so that the kernels are not compiled a second time for another array layout
 _NO_ROWS = np.zeros((0, 3))
+_NO_INERTIA = np.zeros(0)
+_NO_TORQUE_BUFFER = np.zeros((1, 0, 3))
 
 
 @dataclass
@@ -219,7 +223,7 @@ class Engine:
             )
         else:
             w = torque = _NO_ROWS
-            inv_inertia, torque_buffer = _NO_ROWS[:, 0], _NO_ROWS[None]
+            inv_inertia, torque_buffer = _NO_INERTIA, _NO_TORQUE_BUFFER
         done_total, mid = 0, False
         while done_total < n_steps:
             done, box, status = advance(

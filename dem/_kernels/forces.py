@@ -185,17 +185,18 @@ def frictionless_chunks(
                 e = np.uint64(k)
                 j = index[e]
                 dx, dy, dz = _branch(position, shifts, u, j, image[e])
-                if dx * dx + dy * dy + dz * dz >= (ri + radius[j]) ** 2:
-                    continue
+                rj = radius[j]
                 slot = np.uint64(m)
                 block[DX, slot] = dx
                 block[DY, slot] = dy
                 block[DZ, slot] = dz
                 block[RI, slot] = ri
-                block[RJ, slot] = radius[j]
+                block[RJ, slot] = rj
                 pair_i[slot] = u
                 pair_j[slot] = j
-                m += 1
+                # every entry is written and only a contact kept, by advancing m: a third
+                # of the entries are not in contact, in no predictable pattern
+                m += dx * dx + dy * dy + dz * dz < (ri + rj) * (ri + rj)
                 if m == BLOCK:
                     _normal_block(block, m, prefactor, exponent, kind, mantissa, exponent_bits)
                     _scatter_normal(block, m, pair_i, pair_j, buf)
@@ -272,26 +273,25 @@ def frictional_chunks(
                 e = np.uint64(k)
                 j = index[e]
                 dx, dy, dz = _branch(position, shifts, u, j, image[e])
-                if dx * dx + dy * dy + dz * dz >= (ri + radius[j]) ** 2:
-                    spring[e, 0] = 0.0
-                    spring[e, 1] = 0.0
-                    spring[e, 2] = 0.0
-                    continue
+                rj = radius[j]
                 slot = np.uint64(m)
                 block[DX, slot] = dx
                 block[DY, slot] = dy
                 block[DZ, slot] = dz
                 block[RI, slot] = ri
-                block[RJ, slot] = radius[j]
+                block[RJ, slot] = rj
                 for a in range(3):
                     block[VX + a, slot] = velocity[u, a] - velocity[j, a]
                     block[WIX + a, slot] = angular_velocity[u, a]
                     block[WJX + a, slot] = angular_velocity[j, a]
                     block[SX + a, slot] = spring[e, a]
+                    # a pair that separated forgets its spring; a contact's is rewritten
+                    spring[e, a] = 0.0
                 pair_i[slot] = u
                 pair_j[slot] = j
                 entry[slot] = e
-                m += 1
+                # branch-free keep, as in frictionless_chunks
+                m += dx * dx + dy * dy + dz * dz < (ri + rj) * (ri + rj)
                 if m == BLOCK:
                     _frictional_block(
                         block, m, prefactor, shear_prefactor, friction, dt, mantissa, exponent_bits
