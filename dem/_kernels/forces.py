@@ -9,7 +9,8 @@ Parallel scheme: particles are split into fixed chunks; chunk c owns the rows i 
 range and scatters the reaction on j into its own buffer ``buffer[c]``, so no two threads
 write the same memory. The buffers are summed in chunk order, which makes the result
 identical whatever the number of threads running the chunks (a deterministic mode).
-Since j > i >= bounds[c], buffer c is only touched from row bounds[c] on.
+Since j > i >= bounds[c], buffer c is only touched from row bounds[c] on, and up to
+``chunk_end[c]`` (see :func:`~.neighbours.chunk_ends`): the rest of it is never read.
 """
 
 import numpy as np
@@ -159,15 +160,25 @@ def _branch(position, shifts, i, j, code):
 
 @njit(cache=True, parallel=True, error_model="numpy", fastmath=FAST)
 def frictionless_chunks(
-    position, radius, box_length, start, index, image, prefactor, exponent, kind, bounds, buffer
+    position,
+    radius,
+    box_length,
+    start,
+    index,
+    image,
+    prefactor,
+    exponent,
+    kind,
+    bounds,
+    chunk_end,
+    buffer,
 ):
     """Pair forces of each chunk's rows into ``buffer[c]``; sum with :func:`reduce_chunks`."""
-    n = position.shape[0]
     n_chunks = bounds.shape[0] - 1
     shifts = image_shifts(box_length)
     for c in prange(n_chunks):
         buf = buffer[c]
-        for i in range(bounds[c], n):
+        for i in range(bounds[c], chunk_end[c]):
             buf[i, 0] = 0.0
             buf[i, 1] = 0.0
             buf[i, 2] = 0.0
@@ -234,6 +245,7 @@ def frictional_chunks(
     shear_prefactor,
     friction,
     bounds,
+    chunk_end,
     buffer,
     torque_buffer,
 ):
@@ -248,13 +260,12 @@ def frictional_chunks(
     at the middle of the overlap, for both particles, so the angular momentum of the
     packing is conserved exactly. A pair that separates forgets its spring.
     """
-    n = position.shape[0]
     n_chunks = bounds.shape[0] - 1
     shifts = image_shifts(box_length)
     for c in prange(n_chunks):
         buf = buffer[c]
         tbuf = torque_buffer[c]
-        for i in range(bounds[c], n):
+        for i in range(bounds[c], chunk_end[c]):
             for a in range(3):
                 buf[i, a] = 0.0
                 tbuf[i, a] = 0.0
@@ -362,14 +373,26 @@ def frictionless_forces(
     exponent,
     kind,
     bounds,
+    chunk_end,
     buffer,
     force,
 ):
     """Total contact force on each particle (N), into ``force``."""
     frictionless_chunks(
-        position, radius, box_length, start, index, image, prefactor, exponent, kind, bounds, buffer
+        position,
+        radius,
+        box_length,
+        start,
+        index,
+        image,
+        prefactor,
+        exponent,
+        kind,
+        bounds,
+        chunk_end,
+        buffer,
     )
-    reduce_chunks(bounds, buffer, force)
+    reduce_chunks(bounds, chunk_end, buffer, force)
 
 
 @njit(cache=True)
@@ -388,6 +411,7 @@ def frictional_forces(
     shear_prefactor,
     friction,
     bounds,
+    chunk_end,
     buffer,
     torque_buffer,
     force,
@@ -409,25 +433,26 @@ def frictional_forces(
         shear_prefactor,
         friction,
         bounds,
+        chunk_end,
         buffer,
         torque_buffer,
     )
-    reduce_chunks(bounds, buffer, force)
-    reduce_chunks(bounds, torque_buffer, torque)
+    reduce_chunks(bounds, chunk_end, buffer, force)
+    reduce_chunks(bounds, chunk_end, torque_buffer, torque)
 
 
 @njit(cache=True)
-def chunk_sum(bounds, buffer, i, a):
-    """Component a of particle i summed over the chunk buffers, in chunk order."""
+def chunk_sum(bounds, chunk_end, buffer, i, a):
+    """Component a of particle i summed over the chunk buffers that hold it, in chunk order."""
     x = 0.0
     for c in range(bounds.shape[0] - 1):
-        if np.int64(i) >= bounds[c]:
+        if bounds[c] <= np.int64(i) < chunk_end[c]:
             x += buffer[c, i, a]
     return x
 
 
 @njit(cache=True, parallel=True)
-def reduce_chunks(bounds, buffer, out):
+def reduce_chunks(bounds, chunk_end, buffer, out):
     for i in prange(out.shape[0]):
         for a in range(3):
-            out[i, a] = chunk_sum(bounds, buffer, i, a)
+            out[i, a] = chunk_sum(bounds, chunk_end, buffer, i, a)

@@ -25,6 +25,7 @@ REBUILD = 1
 @njit(cache=True, parallel=True, error_model="numpy", fastmath=FAST)
 def _close_and_open(
     bounds,
+    chunk_end,
     buffer,
     force,
     velocity,
@@ -64,7 +65,7 @@ def _close_and_open(
     for c in prange(n_chunks):
         lo = np.uint64(bounds[c])
         hi = np.uint64(bounds[c + 1])
-        f = _chunk_total(buffer, c, lo, hi, force)
+        f = _chunk_total(buffer, chunk_end, c, lo, hi, force)
         if open_next:
             m = 0.0
             for i in range(lo, hi):  # unsigned: no negative-index wraparound
@@ -92,7 +93,7 @@ def _close_and_open(
                     )
                     force[i, a] = f[i, a]
         if angular_velocity.shape[0] > 0:
-            t = _chunk_total(torque_buffer, c, lo, hi, torque)
+            t = _chunk_total(torque_buffer, chunk_end, c, lo, hi, torque)
             for i in range(lo, hi):
                 h = half * inv_inertia[i]
                 for a in range(3):
@@ -110,20 +111,23 @@ def _kick(v, dv, closing, opening, close_factor, open_factor):
 
 
 @njit(cache=True, error_model="numpy", fastmath=FAST)
-def _chunk_total(buffer, c, lo, hi, out):
-    """Rows [lo, hi) of chunk c summed over the buffers that hold them (chunks 0..c).
+def _chunk_total(buffer, chunk_end, c, lo, hi, out):
+    """Rows [lo, hi) of chunk c summed over the buffers that hold them, in chunk order.
 
-    Chunk 0's rows are in buffer 0 alone and are read in place; the others are summed in
-    chunk order into ``out`` (stale scratch until a closing step writes it).
+    Chunk 0's rows are in buffer 0 alone and are read in place; for the others, buffer b
+    holds a prefix [lo, chunk_end[b]) of the rows, summed into ``out`` (stale scratch
+    until a closing step writes it) one contiguous run per buffer.
     """
     if c == 0:
         return buffer[0]
     for i in range(lo, hi):
         for a in range(3):
-            x = buffer[0, i, a]
-            for b in range(1, c + 1):
-                x += buffer[b, i, a]
-            out[i, a] = x
+            out[i, a] = 0.0
+    for b in range(c + 1):
+        src = buffer[b]
+        for i in range(lo, min(hi, np.uint64(chunk_end[b]))):
+            for a in range(3):
+                out[i, a] += src[i, a]
     return out
 
 
@@ -165,6 +169,7 @@ def advance(
     shear_prefactor,
     friction,
     bounds,
+    chunk_end,
     buffer,
     torque_buffer,
 ):
@@ -189,6 +194,7 @@ def advance(
         if close or open_next:
             d = _close_and_open(
                 bounds,
+                chunk_end,
                 buffer,
                 force,
                 velocity,
@@ -229,6 +235,7 @@ def advance(
                 shear_prefactor,
                 friction,
                 bounds,
+                chunk_end,
                 buffer,
                 torque_buffer,
             )
@@ -244,6 +251,7 @@ def advance(
                 exponent,
                 kind,
                 bounds,
+                chunk_end,
                 buffer,
             )
         close = True

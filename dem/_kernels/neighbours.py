@@ -273,3 +273,22 @@ def carry_springs(old_start, old_index, old_spring, new_start, new_index):
                 spring[k, 1] = old_spring[a, 1]
                 spring[k, 2] = old_spring[a, 2]
     return spring
+
+
+@njit(cache=True)
+def chunk_ends(bounds, start, index):
+    """One past the last row that the pairs of each chunk touch (pairs i < j reach j).
+
+    The force kernels zero, and the integrator sums, buffer c over rows [bounds[c],
+    chunk_end[c]) only: particles being numbered in cell order (``packing.random_gas``), a
+    chunk's buffer then spans its own slab and the neighbours just beyond it, not the rest
+    of the packing, which would otherwise be zeroed and read across cores every step.
+    """
+    n_chunks = bounds.shape[0] - 1
+    end = np.empty(n_chunks, np.int64)
+    for c in range(n_chunks):
+        r = bounds[c + 1]
+        for k in range(start[bounds[c]], start[bounds[c + 1]]):
+            r = max(r, np.int64(index[k]) + 1)
+        end[c] = r
+    return end

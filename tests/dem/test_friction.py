@@ -28,6 +28,7 @@ class Pair:
         self.force = np.zeros((2, 3))
         self.torque = np.zeros((2, 3))
         self.bounds = np.array([0, 2])
+        self.chunk_end = np.array([2])
 
     def step(self, velocity, dt, spin=None):
         v = np.zeros((2, 3))
@@ -48,6 +49,7 @@ class Pair:
             self.law.shear_prefactor,
             self.law.friction,
             self.bounds,
+            self.chunk_end,
             np.zeros((1, 2, 3)),
             np.zeros((1, 2, 3)),
             self.force,
