@@ -14,7 +14,7 @@ import numpy as np
 
 from ._kernels import forces as _forces
 from ._kernels.integrate import REBUILD, advance
-from ._kernels.neighbours import build_half_list, carry_springs, chunk_ends, wrap_into_box
+from ._kernels.neighbours import build_half_list, carry_springs, shared_rows, wrap_into_box
 from .laws import ContactLaw
 
 # stand-ins for the rotational arrays of a frictionless scene, contiguous like the real
@@ -136,24 +136,16 @@ class Engine:
         if frictional and s.spring_pairs is not None and len(s.spring_pairs):
             self._start, self._index, order = _csr_from_pairs(s.spring_pairs, n)
             self._spring = np.ascontiguousarray(s.spring[order], float)
-        self._build_list()
+        self.rebuild()
         if self.compute_forces:
             self.evaluate_forces()
-        else:
-            self._seed_buffers()
 
     @property
     def frictional(self) -> bool:
         return self.law.frictional
 
     def rebuild(self):
-        """Between steps: wrap the positions into the box and rebuild the neighbour list,
-        keeping the springs and the current forces."""
-        self._build_list()
-        self._seed_buffers()
-
-    def _build_list(self):
-        # In the middle of a step (forces about to be recomputed) or before the first.
+        """Wrap the positions into the box and rebuild the neighbour list, keeping the springs."""
         s = self.state
         wrap_into_box(s.position, s.box_length)
         start, index, image = build_half_list(
@@ -162,7 +154,7 @@ class Engine:
         if self.frictional:
             self._spring = carry_springs(self._start, self._index, self._spring, start, index)
         self._start, self._index, self._image = start, index, image
-        self.chunk_end = chunk_ends(self.bounds, start, index)
+        self._incoming = shared_rows(self.bounds, start, index)
         self._reference = s.position / s.box_length
         self._box_at_build = s.box_length
         self.n_rebuilds += 1
@@ -186,7 +178,7 @@ class Engine:
                 law.shear_prefactor,
                 law.friction,
                 self.bounds,
-                self.chunk_end,
+                *self._incoming,
                 self.buffer,
                 self.torque_buffer,
                 s.force,
@@ -204,23 +196,10 @@ class Engine:
                 law.exponent,
                 law.kind,
                 self.bounds,
-                self.chunk_end,
+                *self._incoming,
                 self.buffer,
                 s.force,
             )
-
-    def _seed_buffers(self):
-        # The integrator sums the chunk buffers to get the forces: forces that did not come
-        # from the pair loop over this list (a checkpoint's, or any after a rebuild between
-        # steps) go whole into the buffer of the chunk that owns each row.
-        s = self.state
-        for buffer, total in ((self.buffer, s.force), (self.torque_buffer, s.torque)):
-            if buffer is None:
-                continue
-            buffer[:] = 0.0
-            for c in range(self.chunks):
-                rows = slice(self.bounds[c], self.bounds[c + 1])
-                buffer[c, rows] = total[rows]
 
     def advance(self, n_steps, box_step=0.0):
         """Advance ``n_steps`` steps, the box side changing by ``box_step`` (m) each step."""
@@ -267,7 +246,7 @@ class Engine:
                 law.shear_prefactor,
                 law.friction,
                 self.bounds,
-                self.chunk_end,
+                *self._incoming,
                 self.buffer,
                 torque_buffer,
             )
@@ -275,7 +254,7 @@ class Engine:
             done_total += done
             mid = status == REBUILD
             if mid:
-                self._build_list()
+                self.rebuild()
         s.step += n_steps
         s.stage_step += n_steps
 

@@ -9,8 +9,10 @@ Parallel scheme: particles are split into fixed chunks; chunk c owns the rows i 
 range and scatters the reaction on j into its own buffer ``buffer[c]``, so no two threads
 write the same memory. The buffers are summed in chunk order, which makes the result
 identical whatever the number of threads running the chunks (a deterministic mode).
-Since j > i >= bounds[c], buffer c is only touched from row bounds[c] on, and up to
-``chunk_end[c]`` (see :func:`~.neighbours.chunk_ends`): the rest of it is never read.
+Chunk c zeroes its own rows of ``buffer[c]`` before the pair loop; the rows of later chunks
+that it also touches (:func:`~.neighbours.shared_rows`) are added into their owner's buffer
+and cleared by :func:`add_shared`, so that every buffer is zero outside its own rows
+whenever a pair loop starts.
 """
 
 import numpy as np
@@ -160,25 +162,14 @@ def _branch(position, shifts, i, j, code):
 
 @njit(cache=True, parallel=True, error_model="numpy", fastmath=FAST)
 def frictionless_chunks(
-    position,
-    radius,
-    box_length,
-    start,
-    index,
-    image,
-    prefactor,
-    exponent,
-    kind,
-    bounds,
-    chunk_end,
-    buffer,
+    position, radius, box_length, start, index, image, prefactor, exponent, kind, bounds, buffer
 ):
     """Pair forces of each chunk's rows into ``buffer[c]``; sum with :func:`reduce_chunks`."""
     n_chunks = bounds.shape[0] - 1
     shifts = image_shifts(box_length)
     for c in prange(n_chunks):
         buf = buffer[c]
-        for i in range(bounds[c], chunk_end[c]):
+        for i in range(bounds[c], bounds[c + 1]):
             buf[i, 0] = 0.0
             buf[i, 1] = 0.0
             buf[i, 2] = 0.0
@@ -245,7 +236,6 @@ def frictional_chunks(
     shear_prefactor,
     friction,
     bounds,
-    chunk_end,
     buffer,
     torque_buffer,
 ):
@@ -265,7 +255,7 @@ def frictional_chunks(
     for c in prange(n_chunks):
         buf = buffer[c]
         tbuf = torque_buffer[c]
-        for i in range(bounds[c], chunk_end[c]):
+        for i in range(bounds[c], bounds[c + 1]):
             for a in range(3):
                 buf[i, a] = 0.0
                 tbuf[i, a] = 0.0
@@ -373,26 +363,16 @@ def frictionless_forces(
     exponent,
     kind,
     bounds,
-    chunk_end,
+    incoming_start,
+    incoming,
     buffer,
     force,
 ):
     """Total contact force on each particle (N), into ``force``."""
     frictionless_chunks(
-        position,
-        radius,
-        box_length,
-        start,
-        index,
-        image,
-        prefactor,
-        exponent,
-        kind,
-        bounds,
-        chunk_end,
-        buffer,
+        position, radius, box_length, start, index, image, prefactor, exponent, kind, bounds, buffer
     )
-    reduce_chunks(bounds, chunk_end, buffer, force)
+    reduce_chunks(bounds, incoming_start, incoming, buffer, force)
 
 
 @njit(cache=True)
@@ -411,7 +391,8 @@ def frictional_forces(
     shear_prefactor,
     friction,
     bounds,
-    chunk_end,
+    incoming_start,
+    incoming,
     buffer,
     torque_buffer,
     force,
@@ -433,26 +414,31 @@ def frictional_forces(
         shear_prefactor,
         friction,
         bounds,
-        chunk_end,
         buffer,
         torque_buffer,
     )
-    reduce_chunks(bounds, chunk_end, buffer, force)
-    reduce_chunks(bounds, chunk_end, torque_buffer, torque)
+    reduce_chunks(bounds, incoming_start, incoming, buffer, force)
+    reduce_chunks(bounds, incoming_start, incoming, torque_buffer, torque)
 
 
-@njit(cache=True)
-def chunk_sum(bounds, chunk_end, buffer, i, a):
-    """Component a of particle i summed over the chunk buffers that hold it, in chunk order."""
-    x = 0.0
-    for c in range(bounds.shape[0] - 1):
-        if bounds[c] <= np.int64(i) < chunk_end[c]:
-            x += buffer[c, i, a]
-    return x
+@njit(cache=True, error_model="numpy", fastmath=FAST)
+def add_shared(incoming_start, incoming, buffer, c):
+    """Complete the rows of chunk c in ``buffer[c]``: add the reactions that earlier chunks
+    scattered on them, in chunk order, and clear those for the next pair loop."""
+    own = buffer[c]
+    for k in range(incoming_start[c], incoming_start[c + 1]):
+        i = np.uint64(incoming[k, 0])
+        b = np.uint64(incoming[k, 1])
+        for a in range(3):
+            own[i, a] += buffer[b, i, a]
+            buffer[b, i, a] = 0.0
 
 
 @njit(cache=True, parallel=True)
-def reduce_chunks(bounds, chunk_end, buffer, out):
-    for i in prange(out.shape[0]):
-        for a in range(3):
-            out[i, a] = chunk_sum(bounds, chunk_end, buffer, i, a)
+def reduce_chunks(bounds, incoming_start, incoming, buffer, out):
+    """Total force (or torque) of every particle into ``out``."""
+    for c in prange(bounds.shape[0] - 1):
+        add_shared(incoming_start, incoming, buffer, c)
+        for i in range(bounds[c], bounds[c + 1]):
+            for a in range(3):
+                out[i, a] = buffer[c, i, a]

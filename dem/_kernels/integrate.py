@@ -2,12 +2,13 @@
 
 Order within one step, fixed so that a restart reproduces a run (pitfalls: LAMMPS #2944):
 half kick with F(t), drift, affine rescale of all positions to the new box length, neighbour
-list check (positions are wrapped into the box only when the list is rebuilt), forces in the new box, second half kick. Damping -gamma m v acts on the
+list check (positions are wrapped into the box only when the list is rebuilt), forces in
+the new box, second half kick. Damping -gamma m v acts on the
 peculiar (non-affine) velocity, discretised as v <- v (1 - gamma dt/2) + dt/2 F/m, then
 v <- (v + dt/2 F/m) / (1 + gamma dt/2): time-reversible when gamma = 0, second order.
 
-To touch each particle's memory as few times as possible, one parallel pass does the sum of
-the chunk force buffers, the closing half kicks (translation and rotation) of a step and,
+To touch each particle's memory as few times as possible, one parallel pass completes the
+chunk force buffers, does the closing half kicks (translation and rotation) of a step and,
 when another step follows, its opening half kicks, the drift and the largest displacement
 since the list was built: two passes over the particles per step, the other being the pair
 loop.
@@ -16,7 +17,7 @@ loop.
 import numpy as np
 from numba import njit, prange
 
-from .forces import FAST, frictional_chunks, frictionless_chunks
+from .forces import FAST, add_shared, frictional_chunks, frictionless_chunks
 
 CONTINUE = 0
 REBUILD = 1
@@ -25,7 +26,8 @@ REBUILD = 1
 @njit(cache=True, parallel=True, error_model="numpy", fastmath=FAST)
 def _close_and_open(
     bounds,
-    chunk_end,
+    incoming_start,
+    incoming,
     buffer,
     force,
     velocity,
@@ -44,12 +46,13 @@ def _close_and_open(
     angular_velocity,
     inv_inertia,
 ):
-    """Sum the chunk buffers; close the step (half kick) if ``close``; open the next step
+    """Complete the chunk buffers and close the step (half kick) if ``close``; open the next step
     (half kick, drift, affine rescale) if ``open_next``. Rotations are integrated when
     ``angular_velocity`` has rows (frictional scenes) and skipped otherwise.
 
     ``force`` and ``torque`` are written only when no step opens, i.e. when the caller is
-    about to read them. Returns the largest displacement (m) since the list was built.
+    about to read them; a step that opens without closing reads them. Returns the largest
+    displacement (m) since the list was built.
     """
     # The kicks a step skips are multiplications by 1 and additions of 0 * F, exact for
     # finite forces: every combination of close/open runs the same branch-free arithmetic,
@@ -65,7 +68,13 @@ def _close_and_open(
     for c in prange(n_chunks):
         lo = np.uint64(bounds[c])
         hi = np.uint64(bounds[c + 1])
-        f = _chunk_total(buffer, chunk_end, c, lo, hi, force)
+        # closing a step completes this chunk's rows of its own buffer; a step that only
+        # opens uses the forces that the previous closing (or an evaluation) wrote
+        if close:
+            add_shared(incoming_start, incoming, buffer, c)
+            f = buffer[c]
+        else:
+            f = force
         if open_next:
             m = 0.0
             for i in range(lo, hi):  # unsigned: no negative-index wraparound
@@ -93,7 +102,11 @@ def _close_and_open(
                     )
                     force[i, a] = f[i, a]
         if angular_velocity.shape[0] > 0:
-            t = _chunk_total(torque_buffer, chunk_end, c, lo, hi, torque)
+            if close:
+                add_shared(incoming_start, incoming, torque_buffer, c)
+                t = torque_buffer[c]
+            else:
+                t = torque
             for i in range(lo, hi):
                 h = half * inv_inertia[i]
                 for a in range(3):
@@ -108,27 +121,6 @@ def _close_and_open(
 def _kick(v, dv, closing, opening, close_factor, open_factor):
     """Closing half kick and damping, then opening damping and half kick, of one component."""
     return ((v + closing * dv) * close_factor) * open_factor + opening * dv
-
-
-@njit(cache=True, error_model="numpy", fastmath=FAST)
-def _chunk_total(buffer, chunk_end, c, lo, hi, out):
-    """Rows [lo, hi) of chunk c summed over the buffers that hold them, in chunk order.
-
-    Chunk 0's rows are in buffer 0 alone and are read in place; for the others, buffer b
-    holds a prefix [lo, chunk_end[b]) of the rows, summed into ``out`` (stale scratch
-    until a closing step writes it) one contiguous run per buffer.
-    """
-    if c == 0:
-        return buffer[0]
-    for i in range(lo, hi):
-        for a in range(3):
-            out[i, a] = 0.0
-    for b in range(c + 1):
-        src = buffer[b]
-        for i in range(lo, min(hi, np.uint64(chunk_end[b]))):
-            for a in range(3):
-                out[i, a] += src[i, a]
-    return out
 
 
 @njit(cache=True)
@@ -169,7 +161,8 @@ def advance(
     shear_prefactor,
     friction,
     bounds,
-    chunk_end,
+    incoming_start,
+    incoming,
     buffer,
     torque_buffer,
 ):
@@ -177,8 +170,9 @@ def advance(
 
     A frictional scene passes angular velocities, torques, springs and a torque buffer; a
     frictionless one passes them with zero rows, and then integrates no rotation and keeps
-    no spring. ``buffer`` (and ``torque_buffer``) must hold the chunk sums of the current
-    forces on entry, as the force kernels and this function leave them. Returns early with
+    no spring. ``force`` (and ``torque``) must hold the current forces on entry, and the
+    chunk buffers be zero outside their own rows, as the force kernels with
+    :func:`~.forces.reduce_chunks` and this function leave them. Returns early with
     status REBUILD in the middle of a step (after the drift, before the forces) when the
     neighbour list may miss a contact; the caller rebuilds it and calls again with
     ``mid_step=True`` to finish that step.
@@ -194,7 +188,8 @@ def advance(
         if close or open_next:
             d = _close_and_open(
                 bounds,
-                chunk_end,
+                incoming_start,
+                incoming,
                 buffer,
                 force,
                 velocity,
@@ -235,7 +230,6 @@ def advance(
                 shear_prefactor,
                 friction,
                 bounds,
-                chunk_end,
                 buffer,
                 torque_buffer,
             )
@@ -251,7 +245,6 @@ def advance(
                 exponent,
                 kind,
                 bounds,
-                chunk_end,
                 buffer,
             )
         close = True

@@ -276,19 +276,37 @@ def carry_springs(old_start, old_index, old_spring, new_start, new_index):
 
 
 @njit(cache=True)
-def chunk_ends(bounds, start, index):
-    """One past the last row that the pairs of each chunk touch (pairs i < j reach j).
+def shared_rows(bounds, start, index):
+    """Rows of one chunk that the pairs of an earlier chunk also touch.
 
-    The force kernels zero, and the integrator sums, buffer c over rows [bounds[c],
-    chunk_end[c]) only: particles being numbered in cell order (``packing.random_gas``), a
-    chunk's buffer then spans its own slab and the neighbours just beyond it, not the rest
-    of the packing, which would otherwise be zeroed and read across cores every step.
+    Chunk b scatters the reaction of a pair i < j on j into its own buffer, and j may
+    belong to a later chunk c. Returns ``(incoming_start, incoming)``: the entries
+    ``incoming[incoming_start[c]:incoming_start[c+1]]`` are the (row j, chunk b) whose
+    buffer-b value chunk c must add to its own, sorted by b then j. With particles in
+    cell order these are the neighbours across the slab faces, a fraction of the rows.
     """
+    n = start.shape[0] - 1
     n_chunks = bounds.shape[0] - 1
-    end = np.empty(n_chunks, np.int64)
+    last = np.full(n, -1, np.int64)
+    owner = np.empty(n, np.int64)
     for c in range(n_chunks):
-        r = bounds[c + 1]
-        for k in range(start[bounds[c]], start[bounds[c + 1]]):
-            r = max(r, np.int64(index[k]) + 1)
-        end[c] = r
-    return end
+        owner[bounds[c] : bounds[c + 1]] = c
+    keys = np.empty(index.shape[0], np.int64)
+    m = 0
+    for b in range(n_chunks):
+        for k in range(start[bounds[b]], start[bounds[b + 1]]):
+            j = np.int64(index[k])
+            if j >= bounds[b + 1] and last[j] != b:
+                last[j] = b
+                keys[m] = (owner[j] * n_chunks + b) * n + j
+                m += 1
+    keys = np.sort(keys[:m])
+    incoming = np.empty((m, 2), np.int64)
+    incoming_start = np.zeros(n_chunks + 1, np.int64)
+    for k in range(m):
+        incoming[k, 0] = keys[k] % n
+        incoming[k, 1] = keys[k] // n % n_chunks
+        incoming_start[keys[k] // n // n_chunks + 1] += 1
+    for c in range(n_chunks):
+        incoming_start[c + 1] += incoming_start[c]
+    return incoming_start, incoming

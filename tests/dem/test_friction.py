@@ -28,7 +28,7 @@ class Pair:
         self.force = np.zeros((2, 3))
         self.torque = np.zeros((2, 3))
         self.bounds = np.array([0, 2])
-        self.chunk_end = np.array([2])
+        self.incoming = (np.zeros(2, np.int64), np.zeros((0, 2), np.int64))
 
     def step(self, velocity, dt, spin=None):
         v = np.zeros((2, 3))
@@ -49,7 +49,7 @@ class Pair:
             self.law.shear_prefactor,
             self.law.friction,
             self.bounds,
-            self.chunk_end,
+            *self.incoming,
             np.zeros((1, 2, 3)),
             np.zeros((1, 2, 3)),
             self.force,

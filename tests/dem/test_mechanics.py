@@ -162,11 +162,37 @@ def test_results_identical_for_one_and_two_threads(frictional):
     x, r, box = overlapping_packing(200, 0.64, 8)
     runs = []
     for threads in (1, 2):
-        e = engine_for(x, r, box, law, damping=0.05, threads=threads, chunks=2)
+        e = engine_for(x, r, box, law, damping=0.05, threads=threads, chunks=3)
         e.advance(300)
         runs.append(e.state.position.copy())
     numba.set_num_threads(numba.config.NUMBA_NUM_THREADS)
     np.testing.assert_array_equal(runs[0], runs[1])
+
+
+@pytest.mark.parametrize("frictional", [False, True])
+def test_chunking_changes_only_the_order_of_sums(frictional):
+    """Chunks share the rows of their neighbours (also across the periodic faces): forces,
+    torques and a short trajectory agree with one chunk to round-off for any chunk count."""
+    law = laws.hertz_mindlin(friction=0.3 if frictional else 0.0, **GLASS)
+    x, r, box = overlapping_packing(200, 0.64, 8)
+    runs = {}
+    for chunks in (1, 3, 7):
+        e = engine_for(x, r, box, law, damping=0.05, chunks=chunks)
+        first = e.state.force.copy()
+        e.advance(200)
+        torque = None if e.state.torque is None else e.state.torque.copy()
+        runs[chunks] = (first, torque), e.state.position.copy(), e.state.force.copy()
+        assert chunks == 1 or len(e._incoming[1]) > 0  # rows really are shared
+    (f1, t1), x1, g1 = runs[1]
+    scale = np.abs(f1).max()
+    for chunks in (3, 7):
+        (f, t), x_end, g = runs[chunks]
+        np.testing.assert_allclose(f, f1, rtol=0, atol=1e-12 * scale)
+        if frictional:
+            assert np.abs(t1).max() > 0
+            np.testing.assert_allclose(t, t1, rtol=0, atol=1e-8 * np.abs(t1).max())
+        np.testing.assert_allclose(x_end, x1, rtol=0, atol=1e-10 * r.mean())
+        np.testing.assert_allclose(g, g1, rtol=0, atol=1e-9 * scale)
 
 
 def test_free_flight_and_damping_without_contacts():
