@@ -149,7 +149,7 @@ class Engine:
         s = self.state
         wrap_into_box(s.position, s.box_length)
         start, index, image = build_half_list(
-            s.position, s.radius, s.box_length, self.skin, self.frictional
+            s.position, s.radius, s.box_length, self.skin, self.frictional, 4 * self.threads
         )
         if self.frictional:
             self._spring = carry_springs(self._start, self._index, self._spring, start, index)

@@ -1,7 +1,7 @@
 """Cell-list construction of the half Verlet list (pairs i < j) in a periodic cube."""
 
 import numpy as np
-from numba import njit
+from numba import njit, prange
 
 
 @njit(cache=True)
@@ -29,7 +29,7 @@ def cell_order(position, box_length, cell_size):
 
 
 @njit(cache=True)
-def build_half_list(position, radius, box_length, skin, sort_rows=True):
+def build_half_list(position, radius, box_length, skin, sort_rows=True, parts=1):
     """Pairs i < j with |x_i - x_j| < R_i + R_j + skin under the minimum image.
 
     Positions must lie in [0, box_length). Returns CSR arrays ``(start, index, image)``:
@@ -38,102 +38,225 @@ def build_half_list(position, radius, box_length, skin, sort_rows=True):
     in one pass: a frictionless scene has none and skips the sort);
     ``image[k]`` codes the periodic image through which the pair touches (see
     :func:`image_shifts`), so that the force loops need no rounding until the next build.
+    The rows are found in ``parts`` ranges of particles run in parallel (a few per thread
+    balance the load); the list does not depend on it.
     """
     n = position.shape[0]
     r_max = radius.max()
     reach = 2.0 * r_max + skin
     n_cells = int(box_length / reach)
+    if n_cells < 3:
+        # too few cells for a 27-cell stencil without double counting
+        return _all_pairs(position, radius, box_length, skin)
+    members, cell_start, cell, packed = _sort_into_cells(position, radius, n_cells, box_length)
+    most = 27 * np.diff(cell_start).max()  # candidates of one row, at most
+    parts = max(1, min(n, parts))
+    part = np.linspace(0, n, parts + 1).astype(np.int64)
+    # Each part fills its own region of a scratch list, sized from the number of centres
+    # within reach at the mean density (the shell of contacts puts a half list well below
+    # it); a region that would overflow is reported and the build retried with twice as much.
+    per_particle = n / box_length**3 * 4.0 / 3.0 * np.pi * reach**3 + 4.0
+    count = np.empty(n, np.int64)
+    used = np.empty(parts, np.int64)
+    while True:
+        region = np.zeros(parts + 1, np.int64)
+        for q in range(parts):
+            region[q + 1] = region[q] + int(per_particle * (part[q + 1] - part[q])) + most
+        scratch_index = np.empty(region[parts], np.uint32)
+        scratch_image = np.empty(region[parts], np.uint8)
+        if _fill_rows(
+            position,
+            radius,
+            box_length,
+            skin,
+            sort_rows,
+            members,
+            cell_start,
+            cell,
+            packed,
+            n_cells,
+            most,
+            part,
+            region,
+            scratch_index,
+            scratch_image,
+            count,
+            used,
+        ):
+            break
+        per_particle *= 2.0
+    start = np.zeros(n + 1, np.int64)
+    for i in range(n):
+        start[i + 1] = start[i] + count[i]
+    index = np.empty(start[n], np.uint32)
+    image = np.empty(start[n], np.uint8)
+    for q in range(parts):
+        to = start[part[q]]
+        index[to : to + used[q]] = scratch_index[region[q] : region[q] + used[q]]
+        image[to : to + used[q]] = scratch_image[region[q] : region[q] + used[q]]
+    return start, index, image
+
+
+@njit(cache=True)
+def _all_pairs(position, radius, box_length, skin):
+    """The half list by testing every pair, for boxes less than three cells wide."""
+    n = position.shape[0]
     inv_box = 1.0 / box_length
     start = np.zeros(n + 1, np.int64)
     cap = 8 * n + 64
     index = np.empty(cap, np.uint32)
     image = np.empty(cap, np.uint8)
     m = 0
-    if n_cells < 3:
-        # Too few cells for a 27-cell stencil without double counting: all pairs.
-        for i in range(n):
-            if m + n > cap:
-                cap = 2 * cap + n
-                index = _grow(index, cap)
-                image = _grow(image, cap)
-            for j in range(i + 1, n):
-                code = _image_if_within(position, radius, i, j, box_length, inv_box, skin)
-                if code >= 0:
-                    index[m] = j
-                    image[m] = code
-                    m += 1
-            start[i + 1] = m
-    else:
-        members, cell_start, cell, packed = _sort_into_cells(position, radius, n_cells, box_length)
-        most = 27 * np.diff(cell_start).max()  # bound on one row: grow once per row
-        for i in range(n):
-            if m + most > cap:
-                cap = 2 * cap + most
-                index = _grow(index, cap)
-                image = _grow(image, cap)
-            xi, yi, zi = position[i, 0], position[i, 1], position[i, 2]
-            ri = radius[i] + skin
-            cx = cell[i, 0]
-            for oz in range(-1, 2):
-                cz, sz = _wrap_cell(cell[i, 2] + oz, n_cells)
-                for oy in range(-1, 2):
-                    cy, sy = _wrap_cell(cell[i, 1] + oy, n_cells)
-                    # The three cells along x are one run of members unless the stencil
-                    # crosses the x face: then the run of two inner cells plus the
-                    # wrapped one, whose images are shifted by one box. Long runs mean
-                    # fewer mispredicted loop exits, the cost of this loop.
-                    row = (cz * n_cells + cy) * n_cells
-                    lo = max(cx - 1, 0)
-                    hi = min(cx + 1, n_cells - 1)
-                    code = 9 + (sy + 1) * 3 + (sz + 1)
-                    ys = yi + sy * box_length
-                    zs = zi + sz * box_length
-                    m = _scan(
-                        cell_start[row + lo],
-                        cell_start[row + hi + 1],
-                        members,
-                        packed,
-                        xi,
-                        ys,
-                        zs,
-                        ri,
-                        i,
-                        code,
-                        index,
-                        image,
-                        m,
-                    )
-                    if cx == 0 or cx == n_cells - 1:
-                        sx = 1 if cx == 0 else -1
-                        far = row + (n_cells - 1 if cx == 0 else 0)
-                        m = _scan(
-                            cell_start[far],
-                            cell_start[far + 1],
-                            members,
-                            packed,
-                            xi + sx * box_length,
-                            ys,
-                            zs,
-                            ri,
-                            i,
-                            code + 9 * sx,
-                            index,
-                            image,
-                            m,
-                        )
-            start[i + 1] = m
-            # rows are short (a few entries): insertion sort
-            for a in range(start[i] + 1, m if sort_rows else 0):
-                v = index[a]
-                w = image[a]
-                b = a - 1
-                while b >= start[i] and index[b] > v:
-                    index[b + 1] = index[b]
-                    image[b + 1] = image[b]
-                    b -= 1
-                index[b + 1] = v
-                image[b + 1] = w
+    for i in range(n):
+        if m + n > cap:
+            cap = 2 * cap + n
+            index = _grow(index, cap)
+            image = _grow(image, cap)
+        for j in range(i + 1, n):
+            code = _image_if_within(position, radius, i, j, box_length, inv_box, skin)
+            if code >= 0:
+                index[m] = j
+                image[m] = code
+                m += 1
+        start[i + 1] = m
     return start, index[:m].copy(), image[:m].copy()
+
+
+@njit(cache=True, parallel=True)
+def _fill_rows(
+    position,
+    radius,
+    box_length,
+    skin,
+    sort_rows,
+    members,
+    cell_start,
+    cell,
+    packed,
+    n_cells,
+    most,
+    part,
+    region,
+    index,
+    image,
+    count,
+    used,
+):
+    """Rows of the particles of each part into the part's region; False if one overflowed."""
+    parts = part.shape[0] - 1
+    full = np.zeros(parts, np.bool_)
+    for q in prange(parts):
+        m = region[q]
+        for i in range(part[q], part[q + 1]):
+            if m + most > region[q + 1]:
+                full[q] = True
+                break
+            first = m
+            m = _row(
+                i,
+                position,
+                radius,
+                box_length,
+                skin,
+                members,
+                cell_start,
+                cell,
+                packed,
+                n_cells,
+                index,
+                image,
+                m,
+            )
+            count[i] = m - first
+            if sort_rows:
+                _sort_row(index, image, first, m)
+        used[q] = m - region[q]
+    return not full.any()
+
+
+@njit(cache=True)
+def _row(
+    i,
+    position,
+    radius,
+    box_length,
+    skin,
+    members,
+    cell_start,
+    cell,
+    packed,
+    n_cells,
+    index,
+    image,
+    m,
+):
+    """Neighbours j > i of particle i from the 27 cells around it, written from m on."""
+    xi, yi, zi = position[i, 0], position[i, 1], position[i, 2]
+    ri = radius[i] + skin
+    cx = cell[i, 0]
+    for oz in range(-1, 2):
+        cz, sz = _wrap_cell(cell[i, 2] + oz, n_cells)
+        for oy in range(-1, 2):
+            cy, sy = _wrap_cell(cell[i, 1] + oy, n_cells)
+            # The three cells along x are one run of members unless the stencil crosses
+            # the x face: then the run of two inner cells plus the wrapped one, whose
+            # images are shifted by one box. Long runs mean fewer mispredicted loop
+            # exits, the cost of this loop.
+            row = (cz * n_cells + cy) * n_cells
+            lo = max(cx - 1, 0)
+            hi = min(cx + 1, n_cells - 1)
+            code = 9 + (sy + 1) * 3 + (sz + 1)
+            ys = yi + sy * box_length
+            zs = zi + sz * box_length
+            m = _scan(
+                cell_start[row + lo],
+                cell_start[row + hi + 1],
+                members,
+                packed,
+                xi,
+                ys,
+                zs,
+                ri,
+                i,
+                code,
+                index,
+                image,
+                m,
+            )
+            if cx == 0 or cx == n_cells - 1:
+                sx = 1 if cx == 0 else -1
+                far = row + (n_cells - 1 if cx == 0 else 0)
+                m = _scan(
+                    cell_start[far],
+                    cell_start[far + 1],
+                    members,
+                    packed,
+                    xi + sx * box_length,
+                    ys,
+                    zs,
+                    ri,
+                    i,
+                    code + 9 * sx,
+                    index,
+                    image,
+                    m,
+                )
+    return m
+
+
+@njit(cache=True)
+def _sort_row(index, image, first, last):
+    """Insertion sort of one row by neighbour index (rows hold a few entries)."""
+    for a in range(first + 1, last):
+        v = index[a]
+        w = image[a]
+        b = a - 1
+        while b >= first and index[b] > v:
+            index[b + 1] = index[b]
+            image[b + 1] = image[b]
+            b -= 1
+        index[b + 1] = v
+        image[b + 1] = w
 
 
 @njit(cache=True)

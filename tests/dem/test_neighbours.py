@@ -23,8 +23,8 @@ def listed_pairs(start, index, image):
 
 
 @pytest.mark.parametrize("box", [3.0, 5.0, 7.0, 12.0])  # 1, 2, 3 and 5 cells per side
-@pytest.mark.parametrize("sort_rows", [True, False])
-def test_list_is_the_brute_force_set_with_its_images(box, sort_rows):
+@pytest.mark.parametrize("sort_rows, parts", [(True, 1), (False, 7)])
+def test_list_is_the_brute_force_set_with_its_images(box, sort_rows, parts):
     rng = np.random.default_rng(int(box * 10))
     n = 400
     radius = rng.uniform(0.5, 1.0, n)
@@ -34,7 +34,7 @@ def test_list_is_the_brute_force_set_with_its_images(box, sort_rows):
     position[:8] = np.array([[0.0, 0.0, 0.0], [edge, 0.0, edge]] * 4)
     position[8:16, 1] = edge
     skin = 0.15
-    start, index, image = build_half_list(position, radius, box, skin, sort_rows)
+    start, index, image = build_half_list(position, radius, box, skin, sort_rows, parts)
     expected = brute_force_pairs(position, radius, box, skin)
     assert listed_pairs(start, index, image) == expected
     assert np.all(np.diff(start) >= 0) and start[-1] == len(index)
@@ -45,3 +45,15 @@ def test_list_is_the_brute_force_set_with_its_images(box, sort_rows):
     rows = np.repeat(np.arange(n), np.diff(start))
     branch = position[rows] - position[index] + image_shifts(box)[image]
     assert np.all(np.abs(branch) <= box / 2 + 1e-12)
+
+
+def test_clustered_packing_overflows_the_first_guess_and_is_retried():
+    """All particles in one corner of a large box: the rows are far longer than the mean
+    density predicts, so the parallel build must grow its scratch regions and retry."""
+    rng = np.random.default_rng(5)
+    box = 60.0
+    position = rng.uniform(0.0, 6.0, (300, 3))
+    radius = np.full(300, 0.8)
+    start, index, image = build_half_list(position, radius, box, 0.1, True, 3)
+    assert len(index) > 8 * len(radius)  # well beyond the first guess (~4 per particle)
+    assert listed_pairs(start, index, image) == brute_force_pairs(position, radius, box, 0.1)
