@@ -79,11 +79,15 @@ def bench_law(name):
     raise ValueError(f"--law {name!r}: must be one of {', '.join(BENCH_LAWS)}")
 
 
-def run_bench(n=10_000, law_names=BENCH_LAWS, steps=None, threads=(0,), lammps=False, skin=0.1):
+def run_bench(
+    n=10_000, law_names=BENCH_LAWS, steps=None, threads=(0,), lammps=False, skin=0.1, repeat=3
+):
     """Time each law at each thread count on the same packing; JSON-ready figures.
 
     ``threads`` lists thread counts (0: all cores). With ``lammps`` the peer runs the same
     settled positions and velocities, time step and steps with as many MPI ranks as threads.
+    Each side is timed ``repeat`` times and the best run kept: on a shared two-core machine
+    single runs scatter by +-5 %, and the best run is the one least disturbed.
     """
     position1, radius1, box1 = dense_packing(n)
     steps = steps or max(200, int(2e7 / n))
@@ -94,7 +98,18 @@ def run_bench(n=10_000, law_names=BENCH_LAWS, steps=None, threads=(0,), lammps=F
         for count in counts:
             results.append(
                 _time_law(
-                    name, law, r, density, position1, radius1, box1, steps, count, skin, lammps
+                    name,
+                    law,
+                    r,
+                    density,
+                    position1,
+                    radius1,
+                    box1,
+                    steps,
+                    count,
+                    skin,
+                    lammps,
+                    repeat,
                 )
             )
     out = {"n_particles": n, "threads": counts[0], "results": results}
@@ -113,7 +128,9 @@ def run_bench(n=10_000, law_names=BENCH_LAWS, steps=None, threads=(0,), lammps=F
     return out
 
 
-def _time_law(name, law, r, density, position1, radius1, box1, steps, threads, skin, lammps):
+def _time_law(
+    name, law, r, density, position1, radius1, box1, steps, threads, skin, lammps, repeat
+):
     n = len(radius1)
     state = at_rest(position1 * r, radius1 * r, density, box1 * r, law.frictional)
     t = law.contact_time(state.mass, state.radius, MAX_OVERLAP)
@@ -123,9 +140,12 @@ def _time_law(name, law, r, density, position1, radius1, box1, steps, threads, s
     engine.damping_rate = 0.0
     settled = (state.position.copy(), state.velocity.copy())
     rebuilds = engine.n_rebuilds
-    start = time.perf_counter()
-    engine.advance(steps)
-    wall = time.perf_counter() - start
+    walls = []
+    for _ in range(repeat):
+        start = time.perf_counter()
+        engine.advance(steps)
+        walls.append(time.perf_counter() - start)
+    wall = min(walls)
     net = measure.contact_network(state.position, state.radius, state.box_length, law)
     arrays = [
         state.position,
@@ -144,13 +164,14 @@ def _time_law(name, law, r, density, position1, radius1, box1, steps, threads, s
         "n_particles": n,
         "steps": steps,
         "wall_s": wall,
+        "wall_s_all": walls,
         "threads": threads,
         "particle_steps_per_s": n * steps / wall,
         "contacts_per_particle": 2.0 * net.n_contacts / n,
         "neighbour_entries_per_particle": engine.neighbour_entries / n,
         "phi": volume_fraction(state.radius, state.box_length),
         "time_step_s": dt,
-        "rebuilds": engine.n_rebuilds - rebuilds,
+        "rebuilds_per_run": (engine.n_rebuilds - rebuilds) / len(walls),
         "particle_state_bytes_per_particle": sum(a.nbytes for a in arrays) / n,
         "neighbour_list_bytes_per_particle": (
             engine._index.nbytes
@@ -162,12 +183,24 @@ def _time_law(name, law, r, density, position1, radius1, box1, steps, threads, s
     }
     if lammps:
         entry["lammps"] = _lammps_side(
-            law, name, *settled, state.radius, state.box_length, density, dt, steps, threads, entry
+            law,
+            name,
+            *settled,
+            state.radius,
+            state.box_length,
+            density,
+            dt,
+            steps,
+            threads,
+            entry,
+            repeat,
         )
     return entry
 
 
-def _lammps_side(law, name, position, velocity, radius, box, density, dt, steps, ranks, entry):
+def _lammps_side(
+    law, name, position, velocity, radius, box, density, dt, steps, ranks, entry, repeat
+):
     from .peers import lammps as peer
 
     if peer.find_lammps() is None:
@@ -176,21 +209,26 @@ def _lammps_side(law, name, position, velocity, radius, box, density, dt, steps,
         kw = dict(law="hertz_mindlin", shear_modulus=29e9, poisson_ratio=0.2, friction=law.friction)
     else:  # frictionless: LAMMPS tabulates F(r) of the same power law (pair_style table)
         kw = dict(law="power", prefactor=law.prefactor, exponent=law.exponent)
-    res = peer.run_lammps(
-        position,
-        radius,
-        box,
-        density,
-        n_steps=steps,
-        time_step=dt,
-        ranks=ranks,
-        velocity=velocity,
-        **kw,
-    )
+    runs = [
+        peer.run_lammps(
+            position,
+            radius,
+            box,
+            density,
+            n_steps=steps,
+            time_step=dt,
+            ranks=ranks,
+            velocity=velocity,
+            **kw,
+        )
+        for _ in range(repeat)
+    ]
+    res = max(runs, key=lambda r: r["particle_steps_per_s"])
     return {
         "ranks": ranks,
         "particle_steps_per_s": res["particle_steps_per_s"],
         "loop_time_s": res["loop_time_s"],
+        "loop_time_s_all": [r["loop_time_s"] for r in runs],
         "lammps_version": res.get("lammps_version"),
         "pair_style": "gran/hertz/history" if name == "hertz_mindlin" else "table",
         "dem_over_lammps": entry["particle_steps_per_s"] / res["particle_steps_per_s"],

@@ -134,15 +134,19 @@ def cmd_bench(args):
 
     if args.sweep:
         return _sweep(args)
+    if args.repeat < 1:
+        raise UsageError(f"dem bench --repeat {args.repeat}: must be at least 1")
     names = BENCH_LAWS if args.law == "all" else (args.law,)
     threads = tuple(int(t) for t in args.threads.split(","))
-    res = run_bench(args.n, names, args.steps, threads, args.lammps, skin=args.skin)
+    res = run_bench(
+        args.n, names, args.steps, threads, args.lammps, skin=args.skin, repeat=args.repeat
+    )
     if args.json:
         print(_dumps(res))
         return 0
     print(
         f"dem bench: N = {res['n_particles']}, phi = {res['results'][0]['phi']:.3f}, "
-        f"{res['results'][0]['steps']} steps"
+        f"{res['results'][0]['steps']} steps, best of {args.repeat} runs on each side"
     )
     print(
         f"  {'law':20s} {'threads':>7s} {'particle-steps/s':>17s} {'vs HM':>6s} {'Z':>5s} "
@@ -288,6 +292,9 @@ def main(argv=None):
         help="comma-separated thread counts, 0 = all cores (default 0; e.g. 1,2 to time both)",
     )
     p.add_argument("--skin", type=float, default=0.1, help="neighbour skin, fraction of a diameter")
+    p.add_argument(
+        "--repeat", type=int, default=3, help="timed runs per law and side; the best is kept"
+    )
     p.add_argument(
         "--sweep",
         choices=("time_step", "skin"),

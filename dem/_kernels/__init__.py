@@ -8,6 +8,10 @@ kernels it calls and compiles into itself: after an edit of ``forces.py`` the ca
 ``integrate.advance`` would go on running the old pair loop. The kernels are therefore cached
 in a directory named after a digest of all their sources (under ``$NUMBA_CACHE_DIR`` if set,
 else ``~/.cache/jamming/numba``), so that any edit or upgrade recompiles them all once.
+
+The OpenMP threading layer is preferred to TBB when both are present (and the user has not
+chosen): its static schedule runs chunk c on the same thread every step, so a chunk's
+particles stay in one core's cache, measured 4-5 % faster on two cores (``dem bench``).
 """
 
 import hashlib
@@ -35,3 +39,6 @@ def _source_keyed_cache_dir() -> str:
 
 # Read by numba when each cached kernel is decorated, i.e. when the submodules are imported.
 numba.config.CACHE_DIR = _source_keyed_cache_dir()
+
+if not {"NUMBA_THREADING_LAYER", "NUMBA_THREADING_LAYER_PRIORITY"} & set(os.environ):
+    numba.config.THREADING_LAYER_PRIORITY = ["omp", "tbb", "workqueue"]

@@ -129,6 +129,8 @@ def test_bench_prints_the_promised_figures(capsys, tmp_path, monkeypatch):
                 "frictionless_hertz",
                 "--threads",
                 "1",
+                "--repeat",
+                "2",
                 "--json",
             ]
         )
@@ -138,6 +140,9 @@ def test_bench_prints_the_promised_figures(capsys, tmp_path, monkeypatch):
     for key in ("particle_steps_per_s", "n_particles", "contacts_per_particle", "threads"):
         assert key in out
     assert out["n_particles"] == 300 and out["particle_steps_per_s"] > 0
+    (entry,) = out["results"]
+    assert len(entry["wall_s_all"]) == 2 and entry["wall_s"] == min(entry["wall_s_all"])
+    assert main(["bench", "--repeat", "0"]) == 2
 
 
 def test_plot_draws_the_time_series(tmp_path, capsys):
