@@ -137,16 +137,20 @@ def _time_law(
     dt = TIME_STEP_FRACTION * t
     engine = Engine(state, law, dt, 0.5 / t, skin * 2 * r, threads)
     engine.advance(SETTLE_STEPS)  # relax under this law (and compile), not timed
-    engine.damping_rate = 0.0
-    settled = (state.position.copy(), state.velocity.copy())
-    rebuilds = engine.n_rebuilds
-    walls = []
+    engine.store_springs()
+    settled = state.copy()
+    net = measure.contact_network(state.position, state.radius, state.box_length, law)
+    # every timed run, ours and the peer's, starts from the same settled state, undamped
+    walls, rebuilds = [], []
     for _ in range(repeat):
+        state = settled.copy()
+        engine = Engine(state, law, dt, 0.0, skin * 2 * r, threads, compute_forces=False)
+        before = engine.n_rebuilds
         start = time.perf_counter()
         engine.advance(steps)
         walls.append(time.perf_counter() - start)
+        rebuilds.append(engine.n_rebuilds - before)
     wall = min(walls)
-    net = measure.contact_network(state.position, state.radius, state.box_length, law)
     arrays = [
         state.position,
         state.velocity,
@@ -171,7 +175,7 @@ def _time_law(
         "neighbour_entries_per_particle": engine.neighbour_entries / n,
         "phi": volume_fraction(state.radius, state.box_length),
         "time_step_s": dt,
-        "rebuilds_per_run": (engine.n_rebuilds - rebuilds) / len(walls),
+        "rebuilds": rebuilds,
         "particle_state_bytes_per_particle": sum(a.nbytes for a in arrays) / n,
         "neighbour_list_bytes_per_particle": (
             engine._index.nbytes
@@ -185,9 +189,10 @@ def _time_law(
         entry["lammps"] = _lammps_side(
             law,
             name,
-            *settled,
-            state.radius,
-            state.box_length,
+            settled.position,
+            settled.velocity,
+            settled.radius,
+            settled.box_length,
             density,
             dt,
             steps,
