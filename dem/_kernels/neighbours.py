@@ -48,8 +48,8 @@ def build_half_list(position, radius, box_length, skin, sort_rows=True, parts=1)
     if n_cells < 3:
         # too few cells for a 27-cell stencil without double counting
         return _all_pairs(position, radius, box_length, skin)
-    members, cell_start, cell, packed = _sort_into_cells(position, radius, n_cells, box_length)
-    most = 27 * np.diff(cell_start).max()  # candidates of one row, at most
+    cells = _sort_into_cells(position, radius, n_cells, box_length)
+    most = 27 * np.diff(cells[1]).max()  # candidates of one row, at most
     parts = max(1, min(n, parts))
     part = np.linspace(0, n, parts + 1).astype(np.int64)
     # Each part fills its own region of a scratch list, sized from the number of centres
@@ -70,11 +70,7 @@ def build_half_list(position, radius, box_length, skin, sort_rows=True, parts=1)
             box_length,
             skin,
             sort_rows,
-            members,
-            cell_start,
-            cell,
-            packed,
-            n_cells,
+            cells,
             most,
             part,
             region,
@@ -129,11 +125,7 @@ def _fill_rows(
     box_length,
     skin,
     sort_rows,
-    members,
-    cell_start,
-    cell,
-    packed,
-    n_cells,
+    cells,
     most,
     part,
     region,
@@ -142,7 +134,11 @@ def _fill_rows(
     count,
     used,
 ):
-    """Rows of the particles of each part into the part's region; False if one overflowed."""
+    """Rows of the particles of each part into the part's region; False if one overflowed.
+
+    Writes the entries into the regions of ``index`` and ``image``, the row length of each
+    particle into ``count`` and the entries each part wrote into ``used``.
+    """
     parts = part.shape[0] - 1
     full = np.zeros(parts, np.bool_)
     for q in prange(parts):
@@ -152,21 +148,7 @@ def _fill_rows(
                 full[q] = True
                 break
             first = m
-            m = _row(
-                i,
-                position,
-                radius,
-                box_length,
-                skin,
-                members,
-                cell_start,
-                cell,
-                packed,
-                n_cells,
-                index,
-                image,
-                m,
-            )
+            m = _row(i, position, radius, box_length, skin, cells, index, image, m)
             count[i] = m - first
             if sort_rows:
                 _sort_row(index, image, first, m)
@@ -175,22 +157,9 @@ def _fill_rows(
 
 
 @njit(cache=True)
-def _row(
-    i,
-    position,
-    radius,
-    box_length,
-    skin,
-    members,
-    cell_start,
-    cell,
-    packed,
-    n_cells,
-    index,
-    image,
-    m,
-):
+def _row(i, position, radius, box_length, skin, cells, index, image, m):
     """Neighbours j > i of particle i from the 27 cells around it, written from m on."""
+    members, cell_start, cell, packed, n_cells = cells
     xi, yi, zi = position[i, 0], position[i, 1], position[i, 2]
     ri = radius[i] + skin
     cx = cell[i, 0]
@@ -286,10 +255,11 @@ def _scan(first, last, members, packed, xs, ys, zs, ri, i, code, index, image, m
 def _sort_into_cells(position, radius, n_cells, box_length):
     """Counting sort of the particles by cell.
 
-    Returns ``members`` (particle indices, cell by cell, increasing within a cell),
-    ``cell_start`` (members of cell c are ``members[cell_start[c]:cell_start[c+1]]``),
-    ``cell`` (N, 3) cell coordinates of each particle and ``packed`` (N, 4): x, y, z, R
-    of ``members`` in the same order, so that a cell's candidates are read contiguously.
+    Returns ``(members, cell_start, cell, packed, n_cells)``: particle indices cell by cell
+    (increasing within a cell), the members of cell c being
+    ``members[cell_start[c]:cell_start[c+1]]``; the (N, 3) cell coordinates of each
+    particle; x, y, z, R of ``members`` in the same order (N, 4), so that a cell's
+    candidates are read contiguously; and the number of cells per side.
     """
     n = position.shape[0]
     inv_cell = n_cells / box_length
@@ -314,7 +284,7 @@ def _sort_into_cells(position, radius, n_cells, box_length):
         for a in range(3):
             packed[s, a] = position[i, a]
         packed[s, 3] = radius[i]
-    return members, cell_start, cell, packed
+    return members, cell_start, cell, packed, n_cells
 
 
 @njit(cache=True)
