@@ -151,13 +151,27 @@ def _tangential_block(block, m, shear_prefactor, friction, dt):
 
 
 @njit(cache=True, error_model="numpy", fastmath=FAST)
-def _branch(position, shifts, i, j, code):
-    """x_i - x_j through the periodic image the neighbour list recorded (m)."""
-    return (
-        position[i, 0] - position[j, 0] + shifts[code, 0],
-        position[i, 1] - position[j, 1] + shifts[code, 1],
-        position[i, 2] - position[j, 2] + shifts[code, 2],
-    )
+def _stage_normal(block, slot, position, radius, shifts, i, ri, j, code, pair_i, pair_j):
+    """Write the branch vector x_i - x_j (through the periodic image the neighbour list
+    recorded) and both radii (R_i = ``ri``) of pair (i, j) into block column ``slot``;
+    True if touching.
+
+    Every entry is written and only a contact kept, by the caller advancing its count with
+    the result: a third of the entries are not in contact, in no predictable pattern, and a
+    branch on it would be mispredicted as often.
+    """
+    dx = position[i, 0] - position[j, 0] + shifts[code, 0]
+    dy = position[i, 1] - position[j, 1] + shifts[code, 1]
+    dz = position[i, 2] - position[j, 2] + shifts[code, 2]
+    rj = radius[j]
+    block[DX, slot] = dx
+    block[DY, slot] = dy
+    block[DZ, slot] = dz
+    block[RI, slot] = ri
+    block[RJ, slot] = rj
+    pair_i[slot] = i
+    pair_j[slot] = j
+    return dx * dx + dy * dy + dz * dz < (ri + rj) * (ri + rj)
 
 
 @njit(cache=True, parallel=True, error_model="numpy", fastmath=FAST)
@@ -186,19 +200,19 @@ def frictionless_chunks(
             for k in range(start[i], start[i + 1]):
                 e = np.uint64(k)
                 j = index[e]
-                dx, dy, dz = _branch(position, shifts, u, j, image[e])
-                rj = radius[j]
-                slot = np.uint64(m)
-                block[DX, slot] = dx
-                block[DY, slot] = dy
-                block[DZ, slot] = dz
-                block[RI, slot] = ri
-                block[RJ, slot] = rj
-                pair_i[slot] = u
-                pair_j[slot] = j
-                # every entry is written and only a contact kept, by advancing m: a third
-                # of the entries are not in contact, in no predictable pattern
-                m += dx * dx + dy * dy + dz * dz < (ri + rj) * (ri + rj)
+                m += _stage_normal(
+                    block,
+                    np.uint64(m),
+                    position,
+                    radius,
+                    shifts,
+                    u,
+                    ri,
+                    j,
+                    image[e],
+                    pair_i,
+                    pair_j,
+                )
                 if m == BLOCK:
                     _normal_block(block, m, prefactor, exponent, kind, mantissa, exponent_bits)
                     _scatter_normal(block, m, pair_i, pair_j, buf)
@@ -273,14 +287,10 @@ def frictional_chunks(
             for k in range(start[i], start[i + 1]):
                 e = np.uint64(k)
                 j = index[e]
-                dx, dy, dz = _branch(position, shifts, u, j, image[e])
-                rj = radius[j]
                 slot = np.uint64(m)
-                block[DX, slot] = dx
-                block[DY, slot] = dy
-                block[DZ, slot] = dz
-                block[RI, slot] = ri
-                block[RJ, slot] = rj
+                touching = _stage_normal(
+                    block, slot, position, radius, shifts, u, ri, j, image[e], pair_i, pair_j
+                )
                 for a in range(3):
                     block[VX + a, slot] = velocity[u, a] - velocity[j, a]
                     block[WIX + a, slot] = angular_velocity[u, a]
@@ -288,11 +298,8 @@ def frictional_chunks(
                     block[SX + a, slot] = spring[e, a]
                     # a pair that separated forgets its spring; a contact's is rewritten
                     spring[e, a] = 0.0
-                pair_i[slot] = u
-                pair_j[slot] = j
                 entry[slot] = e
-                # branch-free keep, as in frictionless_chunks
-                m += dx * dx + dy * dy + dz * dz < (ri + rj) * (ri + rj)
+                m += touching
                 if m == BLOCK:
                     _frictional_block(
                         block, m, prefactor, shear_prefactor, friction, dt, mantissa, exponent_bits
