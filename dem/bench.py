@@ -178,10 +178,7 @@ def _time_law(
         "rebuilds": rebuilds,
         "particle_state_bytes_per_particle": sum(a.nbytes for a in arrays) / n,
         "neighbour_list_bytes_per_particle": (
-            engine._index.nbytes
-            + engine._start.nbytes
-            + engine._image.nbytes
-            + engine._spring.nbytes
+            sum(a.nbytes for a in engine._neighbours) + engine._spring.nbytes
         )
         / n,
     }

@@ -130,11 +130,17 @@ class Engine:
             raise ValueError("a frictional law needs angular velocities and torques in the state")
         self.torque_buffer = np.zeros((self.chunks, n, 3)) if frictional else None
         self.inv_inertia = 1.0 / s.inertia if frictional else None
-        self._start = np.zeros(n + 1, np.int64)
-        self._index = np.zeros(0, np.uint32)
+        # the kernels' bundles (see _kernels/forces.py): the half list (start, index,
+        # image) and the chunking (bounds, incoming_start, incoming)
+        self._neighbours = (
+            np.zeros(n + 1, np.int64),
+            np.zeros(0, np.uint32),
+            np.zeros(0, np.uint8),
+        )
         self._spring = np.zeros((0, 3))
         if frictional and s.spring_pairs is not None and len(s.spring_pairs):
-            self._start, self._index, order = _csr_from_pairs(s.spring_pairs, n)
+            start, index, order = _csr_from_pairs(s.spring_pairs, n)
+            self._neighbours = (start, index, np.zeros(len(index), np.uint8))
             self._spring = np.ascontiguousarray(s.spring[order], float)
         self.rebuild()
         if self.compute_forces:
@@ -152,16 +158,17 @@ class Engine:
             s.position, s.radius, s.box_length, self.skin, self.frictional, 4 * self.threads
         )
         if self.frictional:
-            self._spring = carry_springs(self._start, self._index, self._spring, start, index)
-        self._start, self._index, self._image = start, index, image
-        self._incoming = shared_rows(self.bounds, start, index)
+            old_start, old_index, _ = self._neighbours
+            self._spring = carry_springs(old_start, old_index, self._spring, start, index)
+        self._neighbours = (start, index, image)
+        self._chunking = (self.bounds, *shared_rows(self.bounds, start, index))
         self._reference = s.position / s.box_length
         self._box_at_build = s.box_length
         self.n_rebuilds += 1
 
     def evaluate_forces(self):
         """Forces (and torques) of the current positions, springs left as they are."""
-        s, law = self.state, self.law
+        s = self.state
         if self.frictional:
             _forces.frictional_forces(
                 s.position,
@@ -169,16 +176,11 @@ class Engine:
                 s.angular_velocity,
                 s.radius,
                 s.box_length,
-                self._start,
-                self._index,
-                self._image,
+                self._neighbours,
                 self._spring,
                 0.0,
-                law.prefactor,
-                law.shear_prefactor,
-                law.friction,
-                self.bounds,
-                *self._incoming,
+                self.law.kernel_parameters,
+                self._chunking,
                 self.buffer,
                 self.torque_buffer,
                 s.force,
@@ -189,14 +191,9 @@ class Engine:
                 s.position,
                 s.radius,
                 s.box_length,
-                self._start,
-                self._index,
-                self._image,
-                law.prefactor,
-                law.exponent,
-                law.kind,
-                self.bounds,
-                *self._incoming,
+                self._neighbours,
+                self.law.kernel_parameters,
+                self._chunking,
                 self.buffer,
                 s.force,
             )
@@ -232,21 +229,14 @@ class Engine:
                 box_step,
                 self.time_step,
                 self.damping_rate,
-                self._start,
-                self._index,
-                self._image,
+                self._neighbours,
                 self._spring,
                 self._reference,
                 self._box_at_build,
                 reach,
                 self.r_max,
-                law.prefactor,
-                law.exponent,
-                law.kind,
-                law.shear_prefactor,
-                law.friction,
-                self.bounds,
-                *self._incoming,
+                law.kernel_parameters,
+                self._chunking,
                 self.buffer,
                 torque_buffer,
             )
@@ -263,8 +253,9 @@ class Engine:
         if not self.frictional:
             return np.zeros((0, 2), np.int64), np.zeros((0, 3))
         keep = np.any(self._spring != 0.0, axis=1)
-        rows = np.repeat(np.arange(self.state.n_particles), np.diff(self._start))
-        pairs = np.stack([rows, self._index], axis=1)[keep]
+        start, index, _ = self._neighbours
+        rows = np.repeat(np.arange(self.state.n_particles), np.diff(start))
+        pairs = np.stack([rows, index], axis=1)[keep]
         return pairs, self._spring[keep].copy()
 
     def store_springs(self):
@@ -273,7 +264,7 @@ class Engine:
 
     @property
     def neighbour_entries(self) -> int:
-        return int(self._index.shape[0])
+        return int(self._neighbours[1].shape[0])
 
 
 def _csr_from_pairs(pairs, n):

@@ -75,6 +75,17 @@ class ContactLaw:
         return self.friction > 0.0 and self.shear_prefactor > 0.0
 
     @property
+    def kernel_parameters(self) -> tuple:
+        """(K, n, kind, k_t / 2, mu): the law as the force kernels take it."""
+        return (
+            float(self.prefactor),
+            float(self.exponent),
+            self.kind,
+            float(self.shear_prefactor),
+            float(self.friction),
+        )
+
+    @property
     def kind(self) -> int:
         """Kernel code of the exponent: linear, square root (Hertz) or general power."""
         if self.exponent == 1.0:

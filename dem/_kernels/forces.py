@@ -5,6 +5,12 @@ K = (2/3) k_n; emulsion: n from the law file; linear: n = 1), so one kernel serv
 with the exponent's special cases (1, 3/2) taken without a power at all and the general
 case by a vectorisable power (vector_math.py).
 
+Arguments travel in three bundles: ``neighbours`` = (start, index, image), the half list in
+CSR form with image codes (see ``neighbours.build_half_list``); ``law`` = (K, n, kind,
+shear prefactor, mu), :attr:`dem.laws.ContactLaw.kernel_parameters`; ``chunking`` =
+(bounds, incoming_start, incoming), the chunk ranges and the rows they share
+(``neighbours.shared_rows``).
+
 Parallel scheme: particles are split into fixed chunks; chunk c owns the rows i of its
 range and scatters the reaction on j into its own buffer ``buffer[c]``, so no two threads
 write the same memory. The buffers are summed in chunk order, which makes the result
@@ -175,10 +181,11 @@ def _stage_normal(block, slot, position, radius, shifts, i, ri, j, code, pair_i,
 
 
 @njit(cache=True, parallel=True, error_model="numpy", fastmath=FAST)
-def frictionless_chunks(
-    position, radius, box_length, start, index, image, prefactor, exponent, kind, bounds, buffer
-):
+def frictionless_chunks(position, radius, box_length, neighbours, law, chunking, buffer):
     """Pair forces of each chunk's rows into ``buffer[c]``; sum with :func:`reduce_chunks`."""
+    start, index, image = neighbours
+    prefactor, exponent, kind = law[0], law[1], law[2]
+    bounds = chunking[0]
     n_chunks = bounds.shape[0] - 1
     shifts = image_shifts(box_length)
     for c in prange(n_chunks):
@@ -241,15 +248,11 @@ def frictional_chunks(
     angular_velocity,
     radius,
     box_length,
-    start,
-    index,
-    image,
+    neighbours,
     spring,
     dt,
-    prefactor,
-    shear_prefactor,
-    friction,
-    bounds,
+    law,
+    chunking,
     buffer,
     torque_buffer,
 ):
@@ -264,6 +267,9 @@ def frictional_chunks(
     at the middle of the overlap, for both particles, so the angular momentum of the
     packing is conserved exactly. A pair that separates forgets its spring.
     """
+    start, index, image = neighbours
+    prefactor, shear_prefactor, friction = law[0], law[3], law[4]
+    bounds = chunking[0]
     n_chunks = bounds.shape[0] - 1
     shifts = image_shifts(box_length)
     for c in prange(n_chunks):
@@ -359,27 +365,10 @@ def _scatter_frictional(block, m, pair_i, pair_j, entry, spring, buf, tbuf):
 
 
 @njit(cache=True)
-def frictionless_forces(
-    position,
-    radius,
-    box_length,
-    start,
-    index,
-    image,
-    prefactor,
-    exponent,
-    kind,
-    bounds,
-    incoming_start,
-    incoming,
-    buffer,
-    force,
-):
+def frictionless_forces(position, radius, box_length, neighbours, law, chunking, buffer, force):
     """Total contact force on each particle (N), into ``force``."""
-    frictionless_chunks(
-        position, radius, box_length, start, index, image, prefactor, exponent, kind, bounds, buffer
-    )
-    reduce_chunks(bounds, incoming_start, incoming, buffer, force)
+    frictionless_chunks(position, radius, box_length, neighbours, law, chunking, buffer)
+    reduce_chunks(chunking, buffer, force)
 
 
 @njit(cache=True)
@@ -389,17 +378,11 @@ def frictional_forces(
     angular_velocity,
     radius,
     box_length,
-    start,
-    index,
-    image,
+    neighbours,
     spring,
     dt,
-    prefactor,
-    shear_prefactor,
-    friction,
-    bounds,
-    incoming_start,
-    incoming,
+    law,
+    chunking,
     buffer,
     torque_buffer,
     force,
@@ -412,20 +395,16 @@ def frictional_forces(
         angular_velocity,
         radius,
         box_length,
-        start,
-        index,
-        image,
+        neighbours,
         spring,
         dt,
-        prefactor,
-        shear_prefactor,
-        friction,
-        bounds,
+        law,
+        chunking,
         buffer,
         torque_buffer,
     )
-    reduce_chunks(bounds, incoming_start, incoming, buffer, force)
-    reduce_chunks(bounds, incoming_start, incoming, torque_buffer, torque)
+    reduce_chunks(chunking, buffer, force)
+    reduce_chunks(chunking, torque_buffer, torque)
 
 
 @njit(cache=True, error_model="numpy", fastmath=FAST)
@@ -442,8 +421,9 @@ def add_shared(incoming_start, incoming, buffer, c):
 
 
 @njit(cache=True, parallel=True)
-def reduce_chunks(bounds, incoming_start, incoming, buffer, out):
+def reduce_chunks(chunking, buffer, out):
     """Total force (or torque) of every particle into ``out``."""
+    bounds, incoming_start, incoming = chunking
     for c in prange(bounds.shape[0] - 1):
         add_shared(incoming_start, incoming, buffer, c)
         for i in range(bounds[c], bounds[c + 1]):

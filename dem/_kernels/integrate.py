@@ -25,9 +25,7 @@ REBUILD = 1
 
 @njit(cache=True, parallel=True, error_model="numpy", fastmath=FAST)
 def _close_and_open(
-    bounds,
-    incoming_start,
-    incoming,
+    chunking,
     buffer,
     force,
     velocity,
@@ -57,6 +55,7 @@ def _close_and_open(
     # The kicks a step skips are multiplications by 1 and additions of 0 * F, exact for
     # finite forces: every combination of close/open runs the same branch-free arithmetic,
     # so that a run resumed between two steps reproduces the uninterrupted one bit for bit.
+    bounds, incoming_start, incoming = chunking
     half = 0.5 * dt
     closing = 1.0 if close else 0.0
     opening = 1.0 if open_next else 0.0
@@ -147,22 +146,14 @@ def advance(
     box_step,
     dt,
     damping,
-    start,
-    index,
-    image,
+    neighbours,
     spring,
     reference_reduced,
     box_at_build,
     reach,
     r_max,
-    prefactor,
-    exponent,
-    kind,
-    shear_prefactor,
-    friction,
-    bounds,
-    incoming_start,
-    incoming,
+    law,
+    chunking,
     buffer,
     torque_buffer,
 ):
@@ -187,9 +178,7 @@ def advance(
         new_box = box_length + box_step if open_next else box_length
         if close or open_next:
             d = _close_and_open(
-                bounds,
-                incoming_start,
-                incoming,
+                chunking,
                 buffer,
                 force,
                 velocity,
@@ -221,31 +210,15 @@ def advance(
                 angular_velocity,
                 radius,
                 box_length,
-                start,
-                index,
-                image,
+                neighbours,
                 spring,
                 dt,
-                prefactor,
-                shear_prefactor,
-                friction,
-                bounds,
+                law,
+                chunking,
                 buffer,
                 torque_buffer,
             )
         else:
-            frictionless_chunks(
-                position,
-                radius,
-                box_length,
-                start,
-                index,
-                image,
-                prefactor,
-                exponent,
-                kind,
-                bounds,
-                buffer,
-            )
+            frictionless_chunks(position, radius, box_length, neighbours, law, chunking, buffer)
         close = True
         done += 1

@@ -21,14 +21,12 @@ class Pair:
         self.x = np.array([[box / 2, box / 2, box / 2], [box / 2 - d, box / 2, box / 2]])
         self.box, self.overlap = box, overlap
         self.r_eff = 2 * r[0] * r[1] / (r[0] + r[1])
-        self.start = np.array([0, 1, 1])
-        self.index = np.array([1], np.int32)
-        self.image = np.array([13], np.int8)  # no periodic shift
+        # one neighbour entry, pair (0, 1), image code 13: no periodic shift
+        self.neighbours = (np.array([0, 1, 1]), np.array([1], np.uint32), np.array([13], np.uint8))
         self.spring = np.zeros((1, 3))
         self.force = np.zeros((2, 3))
         self.torque = np.zeros((2, 3))
-        self.bounds = np.array([0, 2])
-        self.incoming = (np.zeros(2, np.int64), np.zeros((0, 2), np.int64))
+        self.chunking = (np.array([0, 2]), np.zeros(2, np.int64), np.zeros((0, 2), np.int64))
 
     def step(self, velocity, dt, spin=None):
         v = np.zeros((2, 3))
@@ -40,16 +38,11 @@ class Pair:
             w,
             self.r,
             self.box,
-            self.start,
-            self.index,
-            self.image,
+            self.neighbours,
             self.spring,
             dt,
-            self.law.prefactor,
-            self.law.shear_prefactor,
-            self.law.friction,
-            self.bounds,
-            *self.incoming,
+            self.law.kernel_parameters,
+            self.chunking,
             np.zeros((1, 2, 3)),
             np.zeros((1, 2, 3)),
             self.force,

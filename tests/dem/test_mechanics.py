@@ -182,7 +182,7 @@ def test_chunking_changes_only_the_order_of_sums(frictional):
         e.advance(200)
         torque = None if e.state.torque is None else e.state.torque.copy()
         runs[chunks] = (first, torque), e.state.position.copy(), e.state.force.copy()
-        assert chunks == 1 or len(e._incoming[1]) > 0  # rows really are shared
+        assert chunks == 1 or len(e._chunking[2]) > 0  # rows really are shared
     (f1, t1), x1, g1 = runs[1]
     scale = np.abs(f1).max()
     for chunks in (3, 7):
