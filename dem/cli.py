@@ -87,7 +87,8 @@ def _format_summary(s):
         f"  phi                  {s['phi']:.4f}",
         f"  pressure             {s['pressure_Pa']:.4g} Pa",
         f"  coordination number  {s['coordination_number']:.3f} ({s['n_floaters']} floaters "
-        f"excluded; {s['coordination_number_rattlers_removed']:.3f} with {s['n_rattlers']} rattlers removed)",
+        f"excluded; {s['coordination_number_rattlers_removed']:.3f} with {s['n_rattlers']} "
+        "rattlers removed)",
         f"  contacts             {s['n_contacts']}",
         f"  participation number {s['participation_number']:.3f}",
     ]
@@ -154,11 +155,13 @@ def cmd_bench(args):
     )
     for e in res["results"]:
         peer = e.get("lammps", {})
+        nbytes = e["particle_state_bytes_per_particle"] + e["neighbour_list_bytes_per_particle"]
+        nan = float("nan")
         print(
             f"  {e['law']:20s} {e['threads']:7d} {e['particle_steps_per_s']:17.3e} "
             f"{e.get('over_hertz_mindlin', 1.0):6.2f} {e['contacts_per_particle']:5.2f} "
-            f"{e['particle_state_bytes_per_particle'] + e['neighbour_list_bytes_per_particle']:10.0f} "
-            f"{peer.get('particle_steps_per_s', float('nan')):17.3e} {peer.get('dem_over_lammps', float('nan')):10.2f}"
+            f"{nbytes:10.0f} {peer.get('particle_steps_per_s', nan):17.3e} "
+            f"{peer.get('dem_over_lammps', nan):10.2f}"
         )
     return 0
 

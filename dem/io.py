@@ -202,7 +202,8 @@ def read_packing(path):
     n = len(radius)
     if position.shape != (n, 3):
         raise PackingFileError(
-            f"{path}: dataset 'position' has shape {position.shape}; expected ({n}, 3) to match 'radius'"
+            f"{path}: dataset 'position' has shape {position.shape}; "
+            f"expected ({n}, 3) to match 'radius'"
         )
     if not (np.isfinite(box) and box > 0):
         raise PackingFileError(
@@ -218,6 +219,7 @@ def read_packing(path):
         )
     if 2.0 * radius.max() * 2 >= box:
         raise PackingFileError(
-            f"{path}: box_length = {box:g} m is under four particle radii; the minimum image needs more"
+            f"{path}: box_length = {box:g} m is under four particle radii; "
+            "the minimum image needs more"
         )
     return position, radius, box, extras

@@ -79,9 +79,10 @@ def initial_state(scene: Scene) -> State:
     skin = scene.integrator.skin * 2.0 * radius.mean()
     if final_box <= 2.0 * (2.0 * radius.max() + skin):
         raise SceneError(
-            f"{scene.source}: [particles] count = {p.count}: too few particles; at target_phi the box "
-            f"({final_box / (2 * radius.mean()):.2f} diameters) must exceed twice the neighbour reach "
-            f"({2 * (2 * radius.max() + skin) / (2 * radius.mean()):.2f} diameters) for the minimum image"
+            f"{scene.source}: [particles] count = {p.count}: too few particles; at target_phi "
+            f"the box ({final_box / (2 * radius.mean()):.2f} diameters) must exceed twice the "
+            f"neighbour reach ({2 * (2 * radius.max() + skin) / (2 * radius.mean()):.2f} "
+            "diameters) for the minimum image"
         )
     try:
         position, radius, box = random_gas(radius, scene.protocol.initial_phi, rng.integers(2**32))

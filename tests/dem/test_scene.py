@@ -58,7 +58,8 @@ def test_paper_rate_in_m_per_s_maps_to_diameters_per_step():
     [
         (
             {"[protocol]": "[integrator]\ntime_step_fraction = 0.5\n[protocol]"},
-            r"<scene>: \[integrator\] time_step_fraction = 0.5: is beyond the stability limit 0.408",
+            r"<scene>: \[integrator\] time_step_fraction = 0.5: "
+            r"is beyond the stability limit 0.408",
         ),
         (
             {"target_phi": "initial_phi = 0.45\ntarget_phi"},
