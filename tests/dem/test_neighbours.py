@@ -18,12 +18,17 @@ def brute_force_pairs(position, radius, box, skin):
 
 
 def listed_pairs(start, index, image):
+    """{(i, j): image code of x_i - x_j}; a pair listed twice or with i >= j fails."""
     rows = np.repeat(np.arange(len(start) - 1), np.diff(start))
-    return {(a, b): c for a, b, c in zip(rows, index.astype(int), image.astype(int))}
+    pairs = {}
+    for a, b, c in zip(rows, index.astype(int), image.astype(int)):
+        assert a < b and (a, b) not in pairs
+        pairs[(a, b)] = c
+    return pairs
 
 
-@pytest.mark.parametrize("box", [3.0, 5.0, 7.0, 12.0])  # 1, 2, 3 and 5 cells per side
-@pytest.mark.parametrize("sort_rows, parts", [(True, 1), (False, 7)])
+@pytest.mark.parametrize("box", [3.0, 5.0, 7.0, 9.0, 12.0])  # 1, 2, 3, 4, 5 cells a side
+@pytest.mark.parametrize("sort_rows, parts", [(True, 1), (True, 7), (False, 1), (False, 7)])
 def test_list_is_the_brute_force_set_with_its_images(box, sort_rows, parts):
     rng = np.random.default_rng(int(box * 10))
     n = 400
