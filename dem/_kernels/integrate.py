@@ -3,8 +3,8 @@
 Order within one step, fixed so that a restart reproduces a run (pitfalls: LAMMPS #2944):
 half kick with F(t), drift, affine rescale of all positions to the new box length, neighbour
 list check (positions are wrapped into the box only when the list is rebuilt), forces in
-the new box, second half kick. Damping -gamma m v acts on the
-peculiar (non-affine) velocity, discretised as v <- v (1 - gamma dt/2) + dt/2 F/m, then
+the new box, second half kick. Damping -gamma m v acts on the peculiar (non-affine)
+velocity, discretised as v <- v (1 - gamma dt/2) + dt/2 F/m, then
 v <- (v + dt/2 F/m) / (1 + gamma dt/2): time-reversible when gamma = 0, second order.
 
 To touch each particle's memory as few times as possible, one parallel pass completes the
