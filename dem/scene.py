@@ -10,9 +10,10 @@ the allowed range in one line.
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import asdict, dataclass
 from pathlib import Path
+
+import tomllib
 
 from . import laws
 
