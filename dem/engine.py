@@ -97,9 +97,10 @@ class Engine:
     threads : int
         Threads running the force chunks (0: all cores).
     chunks : int
-        Number of chunks the particles are split into (0: one per thread). The chunk
-        buffers are summed in a fixed order, so results depend on the number of chunks,
-        never on the number of threads running them.
+        Number of chunks the particles are split into (0: one per thread), balanced by
+        work at every neighbour-list build. The chunk buffers are summed in a fixed order,
+        so results depend on the number of chunks, never on the number of threads
+        running them.
     compute_forces : bool
         Evaluate forces (with zero spring increment) at construction; off when the state
         comes from a checkpoint that carries its forces.
@@ -161,6 +162,14 @@ class Engine:
             old_start, old_index, _ = self._neighbours
             self._spring = carry_springs(old_start, old_index, self._spring, start, index)
         self._neighbours = (start, index, image)
+        bounds = balanced_bounds(start, self.chunks)
+        if not np.array_equal(bounds, self.bounds):
+            # rows change owner: no buffer may keep values in rows that are no longer its
+            # own (the pair loop about to run, or the forces already stored, supersede them)
+            self.bounds = bounds
+            self.buffer[:] = 0.0
+            if self.torque_buffer is not None:
+                self.torque_buffer[:] = 0.0
         self._chunking = (self.bounds, *shared_rows(self.bounds, start, index))
         self._reference = s.position / s.box_length
         self._box_at_build = s.box_length
@@ -265,6 +274,22 @@ class Engine:
     @property
     def neighbour_entries(self) -> int:
         return int(self._neighbours[1].shape[0])
+
+
+def balanced_bounds(start, chunks, entries_per_particle=1.0):
+    """Chunk boundaries that give each chunk the same work: its neighbour entries plus
+    ``entries_per_particle`` for the kick and the row of each particle.
+
+    Split by particle count, the first chunk of a cell-ordered packing would hold the
+    pairs across both its faces (the middle one and the periodic one, since i < j): 12 %
+    more entries than the second at N = 10^4.
+    """
+    n = len(start) - 1
+    work = start + entries_per_particle * np.arange(n + 1)
+    targets = work[-1] * np.arange(chunks + 1) / chunks
+    bounds = np.searchsorted(work, targets).astype(np.int64)
+    bounds[0], bounds[-1] = 0, n
+    return bounds
 
 
 def _csr_from_pairs(pairs, n):
