@@ -25,11 +25,7 @@ import numpy as np
 from numba import njit, prange
 
 from .neighbours import image_shifts
-from .vector_math import power_block
-
-# Fused multiply-adds and reciprocals, but no assumption that values are finite: mu = inf
-# must stay infinite, and a non-finite state must show as such to the blow-up checks.
-FAST = {"contract", "arcp", "nsz"}
+from .vector_math import FAST, power_block
 
 LINEAR = 0
 HERTZ = 1

@@ -13,6 +13,11 @@ near them) with |p ln x| < 700, tested against ``numpy.power``.
 import numpy as np
 from numba import njit
 
+# Fused multiply-adds and reciprocals for all kernels, but no assumption that values are
+# finite: mu = inf must stay infinite, and a non-finite state must show as such to the
+# blow-up checks.
+FAST = {"contract", "arcp", "nsz"}
+
 _MANTISSA = 0x000FFFFFFFFFFFFF
 _ONE = 0x3FF0000000000000  # bits of 1.0
 _TWO52 = 0x4330000000000000  # bits of 2^52: OR an integer < 2^52 in, subtract 2^52
@@ -24,7 +29,7 @@ _ROUND = 6755399441055744.0  # 1.5 * 2^52: k + _ROUND holds the integer k in its
 _ROUND_BITS = 0x4338000000000000
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", fastmath=FAST)
 def power_block(x, p, out, m, mantissa, exponent):
     """out[:m] = x[:m] ** p for x > 0; ``mantissa``, ``exponent``: int64 scratch of size >= m."""
     bits = x.view(np.int64)
