@@ -87,31 +87,25 @@ def run_bench(
     ``threads`` lists thread counts (0: all cores). With ``lammps`` the peer runs the same
     settled positions and velocities, time step and steps with as many MPI ranks as threads.
     Each side is timed ``repeat`` times and the best run kept: on a shared two-core machine
-    single runs scatter by +-5 %, and the best run is the one least disturbed.
+    single runs scatter by +-5 % and more. Our runs go round all laws and thread counts
+    once per repeat, so that a slow spell of the machine falls on all of them alike and
+    the ratios between laws keep.
     """
     position1, radius1, box1 = dense_packing(n)
     steps = steps or max(200, int(2e7 / n))
     counts = [t or numba.config.NUMBA_NUM_THREADS for t in threads]
-    results = []
+    cases = []
     for name in law_names:
         law, r, density = bench_law(name)
         for count in counts:
-            results.append(
-                _time_law(
-                    name,
-                    law,
-                    r,
-                    density,
-                    position1,
-                    radius1,
-                    box1,
-                    steps,
-                    count,
-                    skin,
-                    lammps,
-                    repeat,
-                )
-            )
+            cases.append(_settle(name, law, r, density, position1, radius1, box1, count, skin))
+    for _ in range(repeat):
+        for case in cases:
+            _timed_run(case, steps)
+    results = [_entry(case, steps) for case in cases]
+    if lammps:
+        for case, entry in zip(cases, results):
+            entry["lammps"] = _lammps_side(case, steps, entry, repeat)
     out = {"n_particles": n, "threads": counts[0], "results": results}
     first = {}
     for e in results:
@@ -128,29 +122,40 @@ def run_bench(
     return out
 
 
-def _time_law(
-    name, law, r, density, position1, radius1, box1, steps, threads, skin, lammps, repeat
-):
-    n = len(radius1)
+def _settle(name, law, r, density, position1, radius1, box1, threads, skin):
+    """The bench packing relaxed under ``law`` (and the kernels compiled), not timed."""
     state = at_rest(position1 * r, radius1 * r, density, box1 * r, law.frictional)
     t = law.contact_time(state.mass, state.radius, MAX_OVERLAP)
     dt = TIME_STEP_FRACTION * t
     engine = Engine(state, law, dt, 0.5 / t, skin * 2 * r, threads)
-    engine.advance(SETTLE_STEPS)  # relax under this law (and compile), not timed
+    engine.advance(SETTLE_STEPS)
     engine.store_springs()
-    settled = state.copy()
-    net = measure.contact_network(state.position, state.radius, state.box_length, law)
+    return {
+        "name": name,
+        "law": law,
+        "density": density,
+        "threads": threads,
+        "dt": dt,
+        "skin": skin * 2 * r,
+        "settled": state.copy(),
+        "network": measure.contact_network(state.position, state.radius, state.box_length, law),
+        "walls": [],
+        "rebuilds": [],
+    }
+
+
+def _timed_run(case, steps):
     # every timed run, ours and the peer's, starts from the same settled state, undamped
-    walls, rebuilds = [], []
-    for _ in range(repeat):
-        state = settled.copy()
-        engine = Engine(state, law, dt, 0.0, skin * 2 * r, threads, compute_forces=False)
-        before = engine.n_rebuilds
-        start = time.perf_counter()
-        engine.advance(steps)
-        walls.append(time.perf_counter() - start)
-        rebuilds.append(engine.n_rebuilds - before)
-    wall = min(walls)
+    law = case["law"]
+    state = case["settled"].copy()
+    engine = Engine(
+        state, law, case["dt"], 0.0, case["skin"], case["threads"], compute_forces=False
+    )
+    before = engine.n_rebuilds
+    start = time.perf_counter()
+    engine.advance(steps)
+    case["walls"].append(time.perf_counter() - start)
+    case["rebuilds"].append(engine.n_rebuilds - before)
     arrays = [
         state.position,
         state.velocity,
@@ -163,71 +168,66 @@ def _time_law(
     ]
     if law.frictional:
         arrays += [state.angular_velocity, state.torque, engine.torque_buffer, engine.inv_inertia]
-    entry = {
-        "law": name,
+    n = state.n_particles
+    case["state_bytes"] = sum(a.nbytes for a in arrays) / n
+    case["list_bytes"] = (sum(a.nbytes for a in engine._neighbours) + engine._spring.nbytes) / n
+    case["entries"] = engine.neighbour_entries / n
+
+
+def _entry(case, steps):
+    settled = case["settled"]
+    n = settled.n_particles
+    wall = min(case["walls"])
+    return {
+        "law": case["name"],
         "n_particles": n,
         "steps": steps,
         "wall_s": wall,
-        "wall_s_all": walls,
-        "threads": threads,
+        "wall_s_all": case["walls"],
+        "threads": case["threads"],
         "particle_steps_per_s": n * steps / wall,
-        "contacts_per_particle": 2.0 * net.n_contacts / n,
-        "neighbour_entries_per_particle": engine.neighbour_entries / n,
-        "phi": volume_fraction(state.radius, state.box_length),
-        "time_step_s": dt,
-        "rebuilds": rebuilds,
-        "particle_state_bytes_per_particle": sum(a.nbytes for a in arrays) / n,
-        "neighbour_list_bytes_per_particle": (
-            sum(a.nbytes for a in engine._neighbours) + engine._spring.nbytes
-        )
-        / n,
+        "contacts_per_particle": 2.0 * case["network"].n_contacts / n,
+        "neighbour_entries_per_particle": case["entries"],
+        "phi": volume_fraction(settled.radius, settled.box_length),
+        "time_step_s": case["dt"],
+        "rebuilds": case["rebuilds"],
+        "particle_state_bytes_per_particle": case["state_bytes"],
+        "neighbour_list_bytes_per_particle": case["list_bytes"],
     }
-    if lammps:
-        entry["lammps"] = _lammps_side(
-            law,
-            name,
-            settled.position,
-            settled.velocity,
-            settled.radius,
-            settled.box_length,
-            density,
-            dt,
-            steps,
-            threads,
-            entry,
-            repeat,
-        )
-    return entry
 
 
-def _lammps_side(
-    law, name, position, velocity, radius, box, density, dt, steps, ranks, entry, repeat
-):
+def _lammps_side(case, steps, entry, repeat):
     from .peers import lammps as peer
 
     if peer.find_lammps() is None:
         return {"error": "lmp not found (apt-get install -y lammps, or set JAMMING_LAMMPS)"}
+    law, name, settled = case["law"], case["name"], case["settled"]
     if name == "hertz_mindlin":
-        kw = dict(law="hertz_mindlin", shear_modulus=29e9, poisson_ratio=0.2, friction=law.friction)
+        kw = {
+            "law": "hertz_mindlin",
+            "shear_modulus": 29e9,
+            "poisson_ratio": 0.2,
+            "friction": law.friction,
+        }
     else:  # frictionless: LAMMPS tabulates F(r) of the same power law (pair_style table)
-        kw = dict(law="power", prefactor=law.prefactor, exponent=law.exponent)
+        kw = {"law": "power", "prefactor": law.prefactor, "exponent": law.exponent}
     runs = [
         peer.run_lammps(
-            position,
-            radius,
-            box,
-            density,
+            settled.position,
+            settled.radius,
+            settled.box_length,
+            case["density"],
             n_steps=steps,
-            time_step=dt,
-            ranks=ranks,
-            velocity=velocity,
+            time_step=case["dt"],
+            ranks=case["threads"],
+            velocity=settled.velocity,
             **kw,
         )
         for _ in range(repeat)
     ]
     res = max(runs, key=lambda r: r["particle_steps_per_s"])
     return {
-        "ranks": ranks,
+        "ranks": case["threads"],
         "particle_steps_per_s": res["particle_steps_per_s"],
         "loop_time_s": res["loop_time_s"],
         "loop_time_s_all": [r["loop_time_s"] for r in runs],
