@@ -153,6 +153,14 @@ def _tangential_block(block, m, shear_prefactor, friction, dt):
 
 
 @njit(cache=True, error_model="numpy", fastmath=FAST)
+def _zero_rows(buf, lo, hi):
+    """Rows [lo, hi) of a chunk's (N, 3) buffer set to zero: the chunk's own rows."""
+    for i in range(lo, hi):
+        for a in range(3):
+            buf[i, a] = 0.0
+
+
+@njit(cache=True, error_model="numpy", fastmath=FAST)
 def _stage_normal(block, slot, position, radius, shifts, i, ri, j, code, pair_i, pair_j):
     """Write the branch vector x_i - x_j (through the periodic image the neighbour list
     recorded) and both radii (R_i = ``ri``) of pair (i, j) into block column ``slot``;
@@ -186,10 +194,7 @@ def frictionless_chunks(position, radius, box_length, neighbours, law, chunking,
     shifts = image_shifts(box_length)
     for c in prange(n_chunks):
         buf = buffer[c]
-        for i in range(bounds[c], bounds[c + 1]):
-            buf[i, 0] = 0.0
-            buf[i, 1] = 0.0
-            buf[i, 2] = 0.0
+        _zero_rows(buf, bounds[c], bounds[c + 1])
         block = np.empty((FRICTIONLESS_ROWS, BLOCK))
         pair_i = np.empty(BLOCK, np.uint64)
         pair_j = np.empty(BLOCK, np.uint64)
@@ -203,18 +208,9 @@ def frictionless_chunks(position, radius, box_length, neighbours, law, chunking,
             for k in range(start[i], start[i + 1]):
                 e = np.uint64(k)
                 j = index[e]
+                slot = np.uint64(m)
                 m += _stage_normal(
-                    block,
-                    np.uint64(m),
-                    position,
-                    radius,
-                    shifts,
-                    u,
-                    ri,
-                    j,
-                    image[e],
-                    pair_i,
-                    pair_j,
+                    block, slot, position, radius, shifts, u, ri, j, image[e], pair_i, pair_j
                 )
                 if m == BLOCK:
                     _normal_block(block, m, prefactor, exponent, kind, mantissa, exponent_bits)
@@ -271,10 +267,8 @@ def frictional_chunks(
     for c in prange(n_chunks):
         buf = buffer[c]
         tbuf = torque_buffer[c]
-        for i in range(bounds[c], bounds[c + 1]):
-            for a in range(3):
-                buf[i, a] = 0.0
-                tbuf[i, a] = 0.0
+        _zero_rows(buf, bounds[c], bounds[c + 1])
+        _zero_rows(tbuf, bounds[c], bounds[c + 1])
         block = np.empty((FRICTIONAL_ROWS, BLOCK))
         pair_i = np.empty(BLOCK, np.uint64)
         pair_j = np.empty(BLOCK, np.uint64)
