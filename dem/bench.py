@@ -1,7 +1,8 @@
 """``dem bench``: particle-steps per second of the force and integration loop.
 
-The packing is a relaxed dense frictionless packing (phi ~ 0.64) made once by the engine
-itself and cached; each law then runs from it with the same time step rule as a scene.
+The packing is a dense frictionless packing (phi ~ 0.64) in mechanical equilibrium, made
+once by the engine itself and cached; each law then settles from it and runs with the same
+time step rule as a scene.
 With ``lammps=True`` the LAMMPS peer runs the same packing, time step and step count in the
 same process, so the ratio is measured side by side.
 """
@@ -18,7 +19,9 @@ import numba
 import numpy as np
 
 from . import laws, measure
+from ._kernels.neighbours import wrap_into_box
 from .engine import Engine, at_rest
+from .minimise import fire
 from .packing import box_length_for, random_gas, volume_fraction
 
 BENCH_LAWS = ("hertz_mindlin", "frictionless_hertz", "emulsion")
@@ -26,10 +29,12 @@ PAPER_LAW = Path(__file__).parent / "data" / "zhang_makse_2005_eq8.json"
 TIME_STEP_FRACTION = 0.1
 MAX_OVERLAP = 0.1
 # Monodisperse spheres compressed this fast jam near 0.64: at 0.65 the packing is jammed
-# for every law, so particles stay put and the timing is of the contact loop, not of
-# neighbour-list rebuilds in a flowing packing.
+# for every law. Minimised, it stays put, so that the timing is of the contact loop, not of
+# neighbour-list rebuilds in a flowing packing (see dense_packing).
 BENCH_PHI = 0.65
 SETTLE_STEPS = 2000
+# unbalanced force ratio of the minimised packing
+EQUILIBRIUM_TOLERANCE = 1e-6
 
 
 def cache_dir() -> Path:
@@ -42,12 +47,18 @@ def cache_dir() -> Path:
 
 
 def dense_packing(n, phi=BENCH_PHI, seed=7):
-    """Unit-radius positions of a relaxed frictionless packing at ``phi``; cached on disk.
+    """Unit-radius positions of a frictionless packing at ``phi`` in mechanical
+    equilibrium; cached on disk. Returns ``(position, radius, box)``.
 
     Made by compressing a random gas at phi = 0.3 with the linear law at 1e-3 diameters
-    per step, then relaxing 3000 steps with damping. Returns ``(position, radius, box)``.
+    per step, then minimising its energy by FIRE to an unbalanced force ratio of 1e-6.
+    Damping alone does not get there: after 3000 damped steps (what this function did
+    before) the ratio was 4e-2, after the bench's settling under the emulsion law 3e-2, and
+    the undamped timed run then turned elastic energy into motion (kinetic energy up 500
+    times, the median particle moved 0.3 R in 3000 steps), so that the frictionless laws
+    rebuilt their lists every 45 steps while Hertz-Mindlin, held by friction, never did.
     """
-    path = cache_dir() / f"bench_packing_n{n}_phi{phi:g}_seed{seed}.h5"
+    path = cache_dir() / f"bench_packing_n{n}_phi{phi:g}_seed{seed}_fire.h5"
     if path.exists():
         with h5py.File(path, "r") as f:
             return f["position"][...], f["radius"][...], float(f.attrs["box_length"])
@@ -60,11 +71,14 @@ def dense_packing(n, phi=BENCH_PHI, seed=7):
     target = box_length_for(radius, phi)
     n_compress = math.ceil((box - target) / 2e-3)
     engine.advance(n_compress, (target - box) / n_compress)
-    engine.advance(3000)
+    result = fire(engine, EQUILIBRIUM_TOLERANCE)
+    wrap_into_box(state.position, state.box_length)
     with h5py.File(path, "w") as f:
         f["position"] = state.position
         f["radius"] = state.radius
         f.attrs["box_length"] = state.box_length
+        f.attrs["unbalanced_force_ratio"] = result.unbalanced_force_ratio
+        f.attrs["fire_steps"] = result.steps
     return state.position.copy(), state.radius.copy(), state.box_length
 
 
@@ -130,14 +144,21 @@ def _settle(name, law, r, density, position1, radius1, box1, threads, skin):
     engine = Engine(state, law, dt, 0.5 / t, skin * 2 * r, threads)
     engine.advance(SETTLE_STEPS)
     engine.store_springs()
+    settled = state.copy()
+    builds = []
+    for _ in range(5):
+        start = time.perf_counter()
+        engine.rebuild()
+        builds.append(time.perf_counter() - start)
     return {
+        "build_s": min(builds),
         "name": name,
         "law": law,
         "density": density,
         "threads": threads,
         "dt": dt,
         "skin": skin * 2 * r,
-        "settled": state.copy(),
+        "settled": settled,
         "network": measure.contact_network(state.position, state.radius, state.box_length, law),
         "walls": [],
         "rebuilds": [],
@@ -191,6 +212,7 @@ def _entry(case, steps):
         "phi": volume_fraction(settled.radius, settled.box_length),
         "time_step_s": case["dt"],
         "rebuilds": case["rebuilds"],
+        "neighbour_list_build_s": case["build_s"],
         "particle_state_bytes_per_particle": case["state_bytes"],
         "neighbour_list_bytes_per_particle": case["list_bytes"],
     }

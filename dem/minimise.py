@@ -1,0 +1,107 @@
+"""Energy minimisation of a frictionless packing by FIRE.
+
+FIRE (Bitzek, Koskinen, Gähler, Moseler & Gumbsch, PRL 97, 170201, 2006) is damped
+molecular dynamics that steers the velocity towards the force while the power F.v stays
+positive and stops the motion when it turns negative. It reaches mechanical equilibrium of
+a jammed packing far sooner than the global viscous damping of the paper's protocol, whose
+slow modes near jamming relax at a rate (omega^2 / gamma) that vanishes as omega -> 0: at
+phi = 0.65, 50 000 damped steps leave an unbalanced force ratio of 1e-2, and the packing
+creeps on when the damping is switched off.
+
+A frictional law has no energy to minimise (its tangential springs depend on the path),
+so only frictionless engines are accepted.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from . import measure
+from ._kernels.minimise import steer
+from .engine import Engine
+
+# Bitzek et al.'s parameters
+_N_MIN = 5
+_F_INC = 1.1
+_F_DEC = 0.5
+_ALPHA_START = 0.1
+_F_ALPHA = 0.99
+
+
+@dataclass(frozen=True)
+class Minimised:
+    """Outcome of :func:`fire`: steps taken, the unbalanced force ratio reached, and
+    whether it is below the tolerance."""
+
+    steps: int
+    unbalanced_force_ratio: float
+    converged: bool
+
+
+def fire(
+    engine: Engine,
+    tolerance: float = 1e-6,
+    max_steps: int = 200_000,
+    max_time_step_factor: float = 5.0,
+    check_every: int = 500,
+) -> Minimised:
+    """Minimise the elastic energy of ``engine``'s state at fixed box; velocities end at zero.
+
+    Parameters
+    ----------
+    engine : Engine
+        A frictionless engine; its state is moved in place. Its time step is the initial
+        FIRE step and is restored on return; its damping is not used.
+    tolerance : float
+        Stop once the unbalanced force ratio (:func:`dem.measure.unbalanced_force_ratio`:
+        mean |net force| on particles with contacts over the mean contact force) is below.
+    max_steps : int
+        Give up after this many steps (``converged`` is then False).
+    max_time_step_factor : float
+        Largest FIRE step, in units of the engine's time step. Measured on 10^4 spheres
+        with the linear law at phi = 0.65 from the engine's 0.1 contact times: 2 takes
+        74 000 steps to 2.6e-7, 5 takes 23 500, and 10 is unstable and never converges.
+    check_every : int
+        Steps between two evaluations of the ratio (each builds the contact network).
+    """
+    if engine.frictional:
+        raise ValueError(
+            f"fire: the law {engine.law.name!r} is frictional; its tangential springs depend "
+            "on the path, so there is no energy to minimise"
+        )
+    if not (0.0 < tolerance and max_steps >= 1 and max_time_step_factor >= 1.0):
+        raise ValueError(
+            "fire: tolerance must be > 0, max_steps >= 1 and max_time_step_factor >= 1"
+        )
+    s = engine.state
+    dt0, damping = engine.time_step, engine.damping_rate
+    dt_max = max_time_step_factor * dt0
+    engine.damping_rate = 0.0
+    alpha, uphill_free = _ALPHA_START, 0
+    ratio, done = _ratio(engine), 0
+    try:
+        while ratio >= tolerance and done < max_steps:
+            for _ in range(min(check_every, max_steps - done)):
+                engine.advance(1)
+                if steer(s.velocity, s.force, alpha) > 0.0:
+                    uphill_free += 1
+                    if uphill_free > _N_MIN:
+                        engine.time_step = min(engine.time_step * _F_INC, dt_max)
+                        alpha *= _F_ALPHA
+                else:  # going uphill: steer stopped every particle
+                    engine.time_step *= _F_DEC
+                    alpha, uphill_free = _ALPHA_START, 0
+            done += min(check_every, max_steps - done)
+            ratio = _ratio(engine)
+    finally:
+        engine.time_step, engine.damping_rate = dt0, damping
+        s.velocity[:] = 0.0
+    return Minimised(done, ratio, ratio < tolerance)
+
+
+def _ratio(engine):
+    s = engine.state
+    network = measure.contact_network(s.position, s.radius, s.box_length, engine.law)
+    if network.n_contacts == 0:
+        return 0.0  # nothing pushes on anything: a gas is in equilibrium
+    return measure.unbalanced_force_ratio(s.force, network)
