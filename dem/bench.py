@@ -52,11 +52,9 @@ def dense_packing(n, phi=BENCH_PHI, seed=7):
 
     Made by compressing a random gas at phi = 0.3 with the linear law at 1e-3 diameters
     per step, then minimising its energy by FIRE to an unbalanced force ratio of 1e-6.
-    Damping alone does not get there: after 3000 damped steps (what this function did
-    before) the ratio was 4e-2, after the bench's settling under the emulsion law 3e-2, and
-    the undamped timed run then turned elastic energy into motion (kinetic energy up 500
-    times, the median particle moved 0.3 R in 3000 steps), so that the frictionless laws
-    rebuilt their lists every 45 steps while Hertz-Mindlin, held by friction, never did.
+    Damping alone leaves a ratio of 4e-2 after 3000 steps, and the frictionless laws then
+    flow during the undamped timed runs, rebuilding their lists every ~45 steps while
+    Hertz-Mindlin, held by friction, stays put (docs/engine.md).
     """
     path = cache_dir() / f"bench_packing_n{n}_phi{phi:g}_seed{seed}_fire.h5"
     if path.exists():

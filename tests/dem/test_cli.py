@@ -142,6 +142,7 @@ def test_bench_prints_the_promised_figures(capsys, tmp_path, monkeypatch):
     assert out["n_particles"] == 300 and out["particle_steps_per_s"] > 0
     (entry,) = out["results"]
     assert len(entry["wall_s_all"]) == 2 and entry["wall_s"] == min(entry["wall_s_all"])
+    assert 0 < entry["neighbour_list_build_s"] < entry["wall_s"]
     assert main(["bench", "--repeat", "0"]) == 2
 
 

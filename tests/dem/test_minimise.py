@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from dem import laws, measure
+from dem import bench, laws, measure
 from dem.minimise import fire
 
 from .builders import GLASS, R_GRAIN, engine_for, overlapping_packing, paper_emulsion_law
@@ -76,3 +76,14 @@ def test_step_and_damping_restored_and_budget_reported():
     assert (result.steps, result.converged) == (300, False)
     assert math.isfinite(result.unbalanced_force_ratio)
     assert (engine.time_step, engine.damping_rate) == (dt, gamma)
+
+
+def test_bench_packing_is_in_mechanical_equilibrium(tmp_path, monkeypatch):
+    monkeypatch.setenv("JAMMING_CACHE", str(tmp_path))
+    x, rad, box = bench.dense_packing(300)
+    assert np.all((x >= 0) & (x < box))
+    law = laws.linear(1.0 / (4.0 * math.pi), 1.0)
+    engine = engine_for(x, rad, box, law, density=1.0)
+    network = measure.contact_network(x, rad, box, law)
+    assert 2 * network.n_contacts / 300 > 6  # jammed: above isostatic
+    assert measure.unbalanced_force_ratio(engine.state.force, network) < bench.EQUILIBRIUM_TOLERANCE
