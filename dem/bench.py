@@ -157,7 +157,9 @@ def _settle(name, law, r, density, position1, radius1, box1, threads, skin):
         "dt": dt,
         "skin": skin * 2 * r,
         "settled": settled,
-        "network": measure.contact_network(state.position, state.radius, state.box_length, law),
+        "network": measure.contact_network(
+            settled.position, settled.radius, settled.box_length, law
+        ),
         "walls": [],
         "rebuilds": [],
     }
