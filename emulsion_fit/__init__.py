@@ -4,8 +4,10 @@ The flow follows Zhang & Makse, PRE 72, 011301 (2005), Sec. II B:
 stack I/O -> droplet detection -> contact facets -> sphere reconstruction ->
 Monte Carlo annealing -> errors-in-variables fit of A_cal = a A_mea^b -> law file.
 """
+
 try:
-    from importlib.metadata import PackageNotFoundError, version as _version
+    from importlib.metadata import PackageNotFoundError
+    from importlib.metadata import version as _version
 
     try:
         __version__ = _version("jamming")
@@ -22,8 +24,8 @@ class StackError(ValueError):
     """
 
 
+from .lawfile import law_from_fit, read_law, validate_law, write_law  # noqa: E402
 from .stack_io import Stack, read_stack, write_stack  # noqa: E402
-from .lawfile import write_law, read_law, validate_law, law_from_fit  # noqa: E402
 
 __all__ = [
     "__version__",

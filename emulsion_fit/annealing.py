@@ -21,6 +21,7 @@ A move of droplet i changes occ_i only inside its bounding box, so the kernel up
 stored sum S and the cost over those voxels only (the PERI pattern), keeping a sweep over a few
 hundred droplets at a fraction of a second.
 """
+
 from __future__ import annotations
 
 import math
@@ -44,8 +45,11 @@ def _occ(dz, dy, dx, R, s2z, s2y, s2x):
     r = math.sqrt(r2)
     if r < 1e-6:
         r = 1e-6
-    s = math.sqrt((dz * dz * s2z + dy * dy * s2y + dx * dx * s2x) / max(r2, 1e-12)) \
-        if r2 > 1e-12 else math.sqrt((s2z + s2y + s2x) / 3)
+    s = (
+        math.sqrt((dz * dz * s2z + dy * dy * s2y + dx * dx * s2x) / max(r2, 1e-12))
+        if r2 > 1e-12
+        else math.sqrt((s2z + s2y + s2x) / 3)
+    )
     u = (r - R) / s
     if u < -CUT:
         return 1.0
@@ -158,8 +162,25 @@ def _apply(S, scratch, lo, hi):
 
 
 @numba.njit(cache=True)
-def _sweep(S, image, weight, params, steps, n_accept, n_try, temperature, inv_2var, s2, vox,
-           bg, contrast, scratch, seed, r_min, r_max):
+def _sweep(
+    S,
+    image,
+    weight,
+    params,
+    steps,
+    n_accept,
+    n_try,
+    temperature,
+    inv_2var,
+    s2,
+    vox,
+    bg,
+    contrast,
+    scratch,
+    seed,
+    r_min,
+    r_max,
+):
     """One Monte Carlo sweep: for each droplet (random order) a centre move and a radius move."""
     np.random.seed(seed)
     n = params.shape[0]
@@ -182,7 +203,9 @@ def _sweep(S, image, weight, params, steps, n_accept, n_try, temperature, inv_2v
                     n_try[i, kind] += 1
                     steps[i, kind] *= 0.9
                     continue
-            d = _move_delta(S, image, weight, params[i], new, s2, vox, bg, contrast, scratch, lo, hi)
+            d = _move_delta(
+                S, image, weight, params[i], new, s2, vox, bg, contrast, scratch, lo, hi
+            )
             if d >= 1e299:
                 n_try[i, kind] += 1
                 steps[i, kind] *= 0.9
@@ -276,34 +299,49 @@ def model_sum(shape, centres_um, radii_um, voxel_size_um, psf_sigma_um):
     """S = sum_i occ_i on the voxel grid (float64)."""
     s2 = effective_sigma_um(psf_sigma_um, voxel_size_um) ** 2
     S = np.zeros(shape, np.float64)
-    params = np.hstack([np.asarray(centres_um, float).reshape(-1, 3),
-                        np.asarray(radii_um, float).reshape(-1, 1)])
+    params = np.hstack(
+        [np.asarray(centres_um, float).reshape(-1, 3), np.asarray(radii_um, float).reshape(-1, 1)]
+    )
     _add_spheres(S, np.ascontiguousarray(params), s2, np.asarray(voxel_size_um, float), 1.0)
     return S
 
 
-def model_image(shape, centres_um, radii_um, voxel_size_um, psf_sigma_um, background_grey,
-                contrast_grey):
+def model_image(
+    shape, centres_um, radii_um, voxel_size_um, psf_sigma_um, background_grey, contrast_grey
+):
     """Annealing model image I_bg + contrast min(1, sum_i occ_i) (float32)."""
     S = model_sum(shape, centres_um, radii_um, voxel_size_um, psf_sigma_um)
     return (background_grey + contrast_grey * np.minimum(S, 1.0)).astype(np.float32)
 
 
-def image_cost(stack, centres_um, radii_um, levels, weight=None, background_grey=None,
-               contrast_grey=None):
+def image_cost(
+    stack, centres_um, radii_um, levels, weight=None, background_grey=None, contrast_grey=None
+):
     """Cost C of a set of spheres against the stack, in units of the noise variance."""
     S = model_sum(stack.shape, centres_um, radii_um, stack.voxel_size_um, stack.psf_sigma_um)
     if weight is None:
         weight = weight_map(stack, levels)
     if background_grey is None:
         background_grey, contrast_grey = fit_levels(S, stack.image, weight)
-    return _cost(S, stack.image.astype(np.float32), weight, background_grey, contrast_grey) \
-        / (2 * levels.noise ** 2)
+    return _cost(S, stack.image.astype(np.float32), weight, background_grey, contrast_grey) / (
+        2 * levels.noise**2
+    )
 
 
-def anneal(stack, centres_um, radii_um, levels, n_sweeps=40, temperature_start=10.0,
-           temperature_end=0.05, step_um=0.2, seed=0, progress=True, r_min_um=0.3,
-           r_max_um=30.0):
+def anneal(
+    stack,
+    centres_um,
+    radii_um,
+    levels,
+    n_sweeps=40,
+    temperature_start=10.0,
+    temperature_end=0.05,
+    step_um=0.2,
+    seed=0,
+    progress=True,
+    r_min_um=0.3,
+    r_max_um=30.0,
+):
     """Anneal droplet centres and radii to the stack.
 
     Parameters
@@ -334,8 +372,14 @@ def anneal(stack, centres_um, radii_um, levels, n_sweeps=40, temperature_start=1
     t0 = time.perf_counter()
     vox = np.asarray(stack.voxel_size_um, float)
     s2 = effective_sigma_um(stack.psf_sigma_um, vox) ** 2
-    params = np.ascontiguousarray(np.hstack([np.asarray(centres_um, float).reshape(-1, 3),
-                                             np.asarray(radii_um, float).reshape(-1, 1)]))
+    params = np.ascontiguousarray(
+        np.hstack(
+            [
+                np.asarray(centres_um, float).reshape(-1, 3),
+                np.asarray(radii_um, float).reshape(-1, 1),
+            ]
+        )
+    )
     n = len(params)
     image = stack.image.astype(np.float32)
     weight0 = weight_map(stack, levels)
@@ -346,10 +390,16 @@ def anneal(stack, centres_um, radii_um, levels, n_sweeps=40, temperature_start=1
     unexplained = unexplained_mask(S, image, bg, contrast)
     weight[unexplained] = 0
     bg, contrast = fit_levels(S, image, weight)
-    inv_2var = 1.0 / (2 * levels.noise ** 2)
+    inv_2var = 1.0 / (2 * levels.noise**2)
     history = [_cost(S, image, weight, bg, contrast) * inv_2var]
-    temps = (temperature_start * (temperature_end / temperature_start)
-             ** (np.arange(n_sweeps) / max(n_sweeps - 1, 1))) if n_sweeps else np.zeros(0)
+    temps = (
+        (
+            temperature_start
+            * (temperature_end / temperature_start) ** (np.arange(n_sweeps) / max(n_sweeps - 1, 1))
+        )
+        if n_sweeps
+        else np.zeros(0)
+    )
     steps = np.full((n, 2), float(step_um))
     acc = np.zeros((n_sweeps, 2))
     smax = np.sqrt(s2.max())
@@ -364,13 +414,38 @@ def anneal(stack, centres_um, radii_um, levels, n_sweeps=40, temperature_start=1
         n_acc = np.zeros((n, 2), np.int64)
         n_try = np.zeros((n, 2), np.int64)
         # the scratch buffer must hold the largest bounding box a move can touch
-        need = int(np.prod(np.minimum(np.ceil(2 * (params[:, 3].max() + CUT * smax + 0.6) / vox + 3),
-                                      np.asarray(stack.shape)))) + 16
+        need = (
+            int(
+                np.prod(
+                    np.minimum(
+                        np.ceil(2 * (params[:, 3].max() + CUT * smax + 0.6) / vox + 3),
+                        np.asarray(stack.shape),
+                    )
+                )
+            )
+            + 16
+        )
         if need > scratch.size:
             scratch = np.empty(need, np.float64)
-        d = _sweep(S, image, weight, params, steps, n_acc, n_try, float(temps[k]), inv_2var, s2,
-                   vox, bg, contrast, scratch, int(seed) * 100003 + k, float(r_min_um),
-                   float(r_max_um))
+        d = _sweep(
+            S,
+            image,
+            weight,
+            params,
+            steps,
+            n_acc,
+            n_try,
+            float(temps[k]),
+            inv_2var,
+            s2,
+            vox,
+            bg,
+            contrast,
+            scratch,
+            int(seed) * 100003 + k,
+            float(r_min_um),
+            float(r_max_um),
+        )
         cost += d * inv_2var
         if k % 10 == 9 or k == n_sweeps - 1:
             # refit the levels and resynchronise the stored cost with a full evaluation
@@ -383,11 +458,26 @@ def anneal(stack, centres_um, radii_um, levels, n_sweeps=40, temperature_start=1
             cost = _cost(S, image, weight, bg, contrast) * inv_2var
         history.append(cost)
         acc[k] = n_acc.sum(0) / np.maximum(n_try.sum(0), 1)
-    return AnnealResult(params[:, :3].copy(), params[:, 3].copy(), np.asarray(history), temps,
-                        acc, bg, contrast, float(levels.noise), time.perf_counter() - t0, weight,
-                        unexplained,
-                        dict(n_sweeps=n_sweeps, temperature_start=temperature_start,
-                             temperature_end=temperature_end, step_um=step_um, seed=seed))
+    return AnnealResult(
+        params[:, :3].copy(),
+        params[:, 3].copy(),
+        np.asarray(history),
+        temps,
+        acc,
+        bg,
+        contrast,
+        float(levels.noise),
+        time.perf_counter() - t0,
+        weight,
+        unexplained,
+        dict(
+            n_sweeps=n_sweeps,
+            temperature_start=temperature_start,
+            temperature_end=temperature_end,
+            step_um=step_um,
+            seed=seed,
+        ),
+    )
 
 
 def radius_bias_um(voxel_size_um, psf_sigma_um, radius_um=3.4):
@@ -404,8 +494,9 @@ def radius_bias_um(voxel_size_um, psf_sigma_um, radius_um=3.4):
     half = radius_um + 4 * np.max(psf_sigma_um) + 1.0
     shape = tuple(int(np.ceil(2 * half / d)) for d in v)
     c = (np.asarray(shape) * v / 2 + 0.37 * v)[None]
-    img = render_image_model(shape, v, psf_sigma_um, c, np.array([radius_um]), 0.0, 1.0,
-                             supersample=2).astype(np.float32)
+    img = render_image_model(
+        shape, v, psf_sigma_um, c, np.array([radius_um]), 0.0, 1.0, supersample=2
+    ).astype(np.float32)
     w = np.ones(shape, np.uint8)
     trial = np.linspace(-0.03, 0.03, 7)
     costs = []
@@ -454,9 +545,19 @@ def _normal_equations(S, resid, weight, params, s2, vox, contrast, JTJ, JTr):
                             JTJ[i, a, b] += ga * contrast * g[b]
 
 
-def polish_exact(stack, centres_um, radii_um, weight, n_iterations=4, damping=0.8,
-                 facet_pairs=None, facet_areas_um2=None, facet_grey=210.0, facet_thickness_um=0.4,
-                 return_covariance=False):
+def polish_exact(
+    stack,
+    centres_um,
+    radii_um,
+    weight,
+    n_iterations=4,
+    damping=0.8,
+    facet_pairs=None,
+    facet_areas_um2=None,
+    facet_grey=210.0,
+    facet_thickness_um=0.4,
+    return_covariance=False,
+):
     """Gauss-Newton refinement of the annealed droplets against the exact forward model.
 
     The residual is taken from the exact sphere-union model (``render_image_model``,
@@ -479,34 +580,60 @@ def polish_exact(stack, centres_um, radii_um, weight, n_iterations=4, damping=0.
 
     vox = np.asarray(stack.voxel_size_um, float)
     s2 = effective_sigma_um(stack.psf_sigma_um, vox) ** 2
-    params = np.ascontiguousarray(np.hstack([np.asarray(centres_um, float).reshape(-1, 3),
-                                             np.asarray(radii_um, float).reshape(-1, 1)]))
+    params = np.ascontiguousarray(
+        np.hstack(
+            [
+                np.asarray(centres_um, float).reshape(-1, 3),
+                np.asarray(radii_um, float).reshape(-1, 1),
+            ]
+        )
+    )
     image = stack.image.astype(np.float64)
     w = weight.astype(bool)
     history = []
     for _ in range(n_iterations + 1):
-        occ = render_image_model(stack.shape, vox, stack.psf_sigma_um, params[:, :3], params[:, 3],
-                                 0.0, 1.0, supersample=2).astype(np.float64)
+        occ = render_image_model(
+            stack.shape,
+            vox,
+            stack.psf_sigma_um,
+            params[:, :3],
+            params[:, 3],
+            0.0,
+            1.0,
+            supersample=2,
+        ).astype(np.float64)
         fac = np.zeros_like(occ)
         if facet_pairs is not None and len(facet_pairs):
             from .synth import contact_geometry
 
             fp = np.asarray(facet_pairs, int)
-            pts, nrm, _ = contact_geometry(params[fp[:, 0], :3], params[fp[:, 1], :3],
-                                           params[fp[:, 0], 3], params[fp[:, 1], 3])
-            fac = render_image_model(stack.shape, vox, stack.psf_sigma_um, np.zeros((0, 3)),
-                                     np.zeros(0), 0.0, 0.0, 1.0,
-                                     dict(points_um=pts, normals=nrm,
-                                          radii_um=np.sqrt(np.clip(facet_areas_um2, 0, None) / np.pi),
-                                          thickness_um=facet_thickness_um),
-                                     supersample=2).astype(np.float64)
+            pts, nrm, _ = contact_geometry(
+                params[fp[:, 0], :3], params[fp[:, 1], :3], params[fp[:, 0], 3], params[fp[:, 1], 3]
+            )
+            fac = render_image_model(
+                stack.shape,
+                vox,
+                stack.psf_sigma_um,
+                np.zeros((0, 3)),
+                np.zeros(0),
+                0.0,
+                0.0,
+                1.0,
+                dict(
+                    points_um=pts,
+                    normals=nrm,
+                    radii_um=np.sqrt(np.clip(facet_areas_um2, 0, None) / np.pi),
+                    thickness_um=facet_thickness_um,
+                ),
+                supersample=2,
+            ).astype(np.float64)
         # model = bg + k occ + (I_facet - bg - k) F is linear in (bg, k): fit them with the facets
         # in place, otherwise the facets' tails inflate the droplet level and every droplet shrinks
         A = np.vstack([1.0 - fac[w], occ[w] - fac[w]]).T
         (bg, contrast), *_ = np.linalg.lstsq(A, image[w] - facet_grey * fac[w], rcond=None)
         model = bg * (1.0 - fac) + contrast * (occ - fac) + facet_grey * fac
         resid = (image - model) * w
-        history.append(float(np.sum(resid ** 2)))
+        history.append(float(np.sum(resid**2)))
         S = np.zeros(stack.shape, np.float64)
         _add_spheres(S, params, s2, vox, 1.0)
         JTJ = np.zeros((len(params), 4, 4))

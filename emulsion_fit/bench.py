@@ -1,6 +1,7 @@
 """Speed-accuracy table: voxel size, noise level and annealing sweeps versus the error in b
 and a and the wall time (``emulsion-fit bench``). Not a timed test: wall times depend on the
 machine and on its load, compare rows of one table only."""
+
 from __future__ import annotations
 
 import csv
@@ -17,7 +18,11 @@ ROWS = [
     ("0 sweeps (detection + polish only)", {}, {"n_sweeps": 0}),
     ("10 sweeps", {}, {"n_sweeps": 10}),
     ("no polish (annealing only, radius-bias corrected)", {}, {"polish_iterations": 0}),
-    ("high noise (1 photon/grey, read noise 4)", {"photons_per_grey": 1.0, "read_noise_grey": 4.0}, {}),
+    (
+        "high noise (1 photon/grey, read noise 4)",
+        {"photons_per_grey": 1.0, "read_noise_grey": 4.0},
+        {},
+    ),
     ("low noise (16 photons/grey)", {"photons_per_grey": 16.0}, {}),
     ("coarse voxels 0.6/0.3/0.3 um", {"voxel_size_um": (0.6, 0.3, 0.3)}, {}),
     ("fine voxels 0.3/0.15/0.15 um", {"voxel_size_um": (0.3, 0.15, 0.15)}, {}),
@@ -49,12 +54,16 @@ def run_row(label, synth_kw, fit_kw, box_length_um, seed):
         return row
     fa, fb = r.fit_after, r.fit_before
     row.update(
-        n_contacts=fa.n_contacts, b=fa.area_exponent, b_error=fa.area_exponent - b0,
+        n_contacts=fa.n_contacts,
+        b=fa.area_exponent,
+        b_error=fa.area_exponent - b0,
         b_ci_halfwidth=float(np.diff(fa.ci_area_exponent)[0] / 2),
-        a=fa.area_prefactor, a_rel_error=fa.area_prefactor / a0 - 1,
+        a=fa.area_prefactor,
+        a_rel_error=fa.area_prefactor / a0 - 1,
         b_before=fb.area_exponent if fb else float("nan"),
         b_error_before=(fb.area_exponent - b0) if fb else float("nan"),
-        wall_time_s=time.perf_counter() - t, annealing_s=r.wall_time_s.get("annealing_s", 0.0),
+        wall_time_s=time.perf_counter() - t,
+        annealing_s=r.wall_time_s.get("annealing_s", 0.0),
     )
     return row
 
@@ -69,16 +78,32 @@ def run_bench(output, quick=False, box_length_um=32.0, seed=1, rows=None):
         row = run_row(label, skw, fkw, box_length_um, seed)
         results.append(row)
         print(json.dumps(row))
-    cols = ["configuration", "plant_b", "b", "b_error", "b_ci_halfwidth", "b_error_before",
-            "plant_a", "a", "a_rel_error", "n_contacts", "wall_time_s", "annealing_s"]
+    cols = [
+        "configuration",
+        "plant_b",
+        "b",
+        "b_error",
+        "b_ci_halfwidth",
+        "b_error_before",
+        "plant_a",
+        "a",
+        "a_rel_error",
+        "n_contacts",
+        "wall_time_s",
+        "annealing_s",
+    ]
     base = output[:-3] if output.endswith(".md") else output
     with open(base + ".csv", "w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=cols + ["contacts_in_image", "error"], extrasaction="ignore")
+        w = csv.DictWriter(
+            fh, fieldnames=cols + ["contacts_in_image", "error"], extrasaction="ignore"
+        )
         w.writeheader()
         for r in results:
             w.writerow(r)
     with open(output, "w") as fh:
-        fh.write(f"# emulsion-fit bench (version {__version__}, box {box_length_um} um, seed {seed})\n\n")
+        fh.write(
+            f"# emulsion-fit bench (version {__version__}, box {box_length_um} um, seed {seed})\n\n"
+        )
         fh.write("| " + " | ".join(cols) + " |\n|" + "---|" * len(cols) + "\n")
         for r in results:
             cells = []

@@ -2,6 +2,7 @@
 
 Every bad input ends with one line on stderr, ``emulsion-fit: error: ...``, and exit code 2.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -29,6 +30,7 @@ def _positive(name):
         if not np.isfinite(v) or v <= 0:
             raise argparse.ArgumentTypeError(f"{name}={text!r} must be a positive number")
         return v
+
     return conv
 
 
@@ -42,14 +44,21 @@ def cmd_synth(args):
     from .synth import synthesize
 
     stack, truth, attrs = synthesize(
-        box_length_um=args.box_length_um, volume_fraction=args.volume_fraction,
-        mean_radius_um=args.mean_radius_um, polydispersity=args.polydispersity,
-        area_prefactor=args.area_prefactor, area_exponent=args.area_exponent,
+        box_length_um=args.box_length_um,
+        volume_fraction=args.volume_fraction,
+        mean_radius_um=args.mean_radius_um,
+        polydispersity=args.polydispersity,
+        area_prefactor=args.area_prefactor,
+        area_exponent=args.area_exponent,
         area_scatter=args.area_scatter,
         voxel_size_um=tuple(args.voxel_size) if args.voxel_size else None,
         psf_sigma_um=tuple(args.psf_sigma) if args.psf_sigma else None,
-        photons_per_grey=args.photons_per_grey, read_noise_grey=args.read_noise_grey,
-        facet_grey=args.facet_grey, facet_thickness_um=args.facet_thickness_um, seed=args.seed)
+        photons_per_grey=args.photons_per_grey,
+        read_noise_grey=args.read_noise_grey,
+        facet_grey=args.facet_grey,
+        facet_thickness_um=args.facet_thickness_um,
+        seed=args.seed,
+    )
     attrs["command"] = " ".join(sys.argv)
     write_stack(args.output, stack, truth, attrs)
     from .synth import contact_geometry
@@ -57,21 +66,34 @@ def cmd_synth(args):
     ext = stack.extent_um
     c, r, p = truth["centres_um"], truth["radii_um"], truth["contacts"]
     n_in = int(np.all((c >= 0) & (c < ext), axis=1).sum())
-    pts = contact_geometry(c[p[:, 0]], c[p[:, 1]], r[p[:, 0]], r[p[:, 1]])[0] if len(p) else np.zeros((0, 3))
+    pts = (
+        contact_geometry(c[p[:, 0]], c[p[:, 1]], r[p[:, 0]], r[p[:, 1]])[0]
+        if len(p)
+        else np.zeros((0, 3))
+    )
     k_in = int(np.all((pts >= 0) & (pts < ext), axis=1).sum())
-    print(f"wrote {args.output}: image {stack.shape} voxels of {stack.voxel_size_um.tolist()} um, "
-          f"{n_in} droplet centres and {k_in} contact points inside the image "
-          f"(plant a={truth['attrs']['area_prefactor']}, b={truth['attrs']['area_exponent']}, "
-          f"seed={args.seed})")
+    print(
+        f"wrote {args.output}: image {stack.shape} voxels of {stack.voxel_size_um.tolist()} um, "
+        f"{n_in} droplet centres and {k_in} contact points inside the image "
+        f"(plant a={truth['attrs']['area_prefactor']}, b={truth['attrs']['area_exponent']}, "
+        f"seed={args.seed})"
+    )
 
 
 def _fit_options(args):
-    return dict(n_sweeps=args.sweeps, change_tolerance=args.change_tolerance,
-                min_significance=args.min_significance, min_xi_um=args.min_xi_um,
-                facet_grey=args.facet_grey,
-                facet_thickness_um=args.facet_thickness_um, method=args.method,
-                deming_ratio=args.deming_ratio, n_bootstrap=args.bootstrap, seed=args.seed,
-                min_contacts=args.min_contacts)
+    return dict(
+        n_sweeps=args.sweeps,
+        change_tolerance=args.change_tolerance,
+        min_significance=args.min_significance,
+        min_xi_um=args.min_xi_um,
+        facet_grey=args.facet_grey,
+        facet_thickness_um=args.facet_thickness_um,
+        method=args.method,
+        deming_ratio=args.deming_ratio,
+        n_bootstrap=args.bootstrap,
+        seed=args.seed,
+        min_contacts=args.min_contacts,
+    )
 
 
 def format_report(law):
@@ -80,32 +102,47 @@ def format_report(law):
     c = r["counts"]
     lines = [
         f"droplets: {c['droplets']} ({c['droplets_cut_by_border']} cut by the border)",
-        f"contacts: {c['candidates_after']} overlapping pairs after annealing, {c['selected_after']} "
-        f"used (rejected, overlapping: {c['rejected_changed']} changed > tolerance, "
+        f"contacts: {c['candidates_after']} overlapping pairs after annealing, "
+        f"{c['selected_after']} used (rejected, overlapping: "
+        f"{c['rejected_changed']} changed > tolerance, "
         f"{c['rejected_border']} at the border, {c['rejected_saturated']} saturated, "
         f"{c['rejected_small_xi']} with small xi, {c['rejected_faint']} faint)",
         f"after annealing : A_cal = {fa['area_prefactor']:.3f} A_mea^{fa['area_exponent']:.3f}  "
         f"b in [{fa['ci_area_exponent'][0]:.3f}, {fa['ci_area_exponent'][1]:.3f}], "
         f"a in [{fa['ci_area_prefactor'][0]:.3f}, {fa['ci_area_prefactor'][1]:.3f}] "
-        f"({100 * fa['level']:.0f} %), N = {fa['n_contacts']}, rms log residual {fa['residual_rms']:.3f}",
+        f"({100 * fa['level']:.0f} %), N = {fa['n_contacts']}, "
+        f"rms log residual {fa['residual_rms']:.3f}",
     ]
     if fb is not None:
         e = r["annealing_effect"]
         lines.append(
-            f"before annealing: A_cal = {fb['area_prefactor']:.3g} A_mea^{fb['area_exponent']:.3f}  "
+            f"before annealing: A_cal = {fb['area_prefactor']:.3g} "
+            f"A_mea^{fb['area_exponent']:.3f}  "
             f"b in [{fb['ci_area_exponent'][0]:.3f}, {fb['ci_area_exponent'][1]:.3f}], "
             f"N = {fb['n_contacts']}, rms log residual {fb['residual_rms']:.3f}"
-            + ("  (b on the estimator's bound: the detected droplets give no usable law)"
-               if fb.get("at_bound") else ""))
-        ciw = "n/a (degenerate before)" if e["ci_width_ratio"] is None else f"x{e['ci_width_ratio']:.2f}"
+            + (
+                "  (b on the estimator's bound: the detected droplets give no usable law)"
+                if fb.get("at_bound")
+                else ""
+            )
+        )
+        ciw = (
+            "n/a (degenerate before)"
+            if e["ci_width_ratio"] is None
+            else f"x{e['ci_width_ratio']:.2f}"
+        )
         lines.append(
-            f"annealing changed b by {e['exponent_change']:+.3f}, a by x{e['prefactor_ratio']:.3g}; "
+            f"annealing changed b by {e['exponent_change']:+.3f}, "
+            f"a by x{e['prefactor_ratio']:.3g}; "
             f"rms log residual x{e['residual_rms_ratio']:.2f}, width of the b interval {ciw}; "
-            f"image cost {r['image_cost_before']:.4g} -> {r['image_cost_after']:.4g}")
+            f"image cost {r['image_cost_before']:.4g} -> {r['image_cost_after']:.4g}"
+        )
     else:
         lines.append("before annealing: fewer than 5 usable contacts, no fit")
-    lines.append(f"force law: f = {law['force_prefactor']:.4f} sigma R^{law['radius_exponent']:.3f} "
-                 f"xi^{law['force_exponent']:.3f} (lengths in um)")
+    lines.append(
+        f"force law: f = {law['force_prefactor']:.4f} sigma R^{law['radius_exponent']:.3f} "
+        f"xi^{law['force_exponent']:.3f} (lengths in um)"
+    )
     return "\n".join(lines)
 
 
@@ -134,52 +171,79 @@ def cmd_score(args):
 
     law = read_law(args.law)
     stack = read_stack(args.stack, voxel_size_um=args.voxel_size)
-    res = read_results(args.results or law["provenance"].get("results_file") or _results_path(args.law))
+    res = read_results(
+        args.results or law["provenance"].get("results_file") or _results_path(args.law)
+    )
     s = score(res, read_truth(args.stack), stack.extent_um)
-    s["law"] = dict(a=law["area_prefactor"], b=law["area_exponent"],
-                    a_ci=law["confidence_intervals"]["area_prefactor"],
-                    b_ci=law["confidence_intervals"]["area_exponent"],
-                    b_error=law["area_exponent"] - s["plant"]["b"],
-                    a_relative_error=law["area_prefactor"] / s["plant"]["a"] - 1)
+    s["law"] = dict(
+        a=law["area_prefactor"],
+        b=law["area_exponent"],
+        a_ci=law["confidence_intervals"]["area_prefactor"],
+        b_ci=law["confidence_intervals"]["area_exponent"],
+        b_error=law["area_exponent"] - s["plant"]["b"],
+        a_relative_error=law["area_prefactor"] / s["plant"]["a"] - 1,
+    )
     fb = law.get("fit_report", {}).get("before_annealing")
     if fb:
-        s["law_before_annealing"] = dict(a=fb["area_prefactor"], b=fb["area_exponent"],
-                                         b_error=fb["area_exponent"] - s["plant"]["b"],
-                                         a_relative_error=fb["area_prefactor"] / s["plant"]["a"] - 1)
+        s["law_before_annealing"] = dict(
+            a=fb["area_prefactor"],
+            b=fb["area_exponent"],
+            b_error=fb["area_exponent"] - s["plant"]["b"],
+            a_relative_error=fb["area_prefactor"] / s["plant"]["a"] - 1,
+        )
     if args.json:
         print(json.dumps(s, indent=2))
         return
     for stage in ("initial", "annealed"):
         d = s[stage]
-        print(f"droplets {stage:9s}: recall {d['recall']:.3f} precision {d['precision']:.3f} | all "
-              f"matched: centre rms {d['centre_rms_um']:.3f} um, radius bias {d['radius_bias_um']:+.3f} "
-              f"rms {d['radius_rms_um']:.3f} um | {d['whole_droplets']} whole: centre rms "
-              f"{d['whole_centre_rms_um']:.3f} um, radius rms {d['whole_radius_rms_um']:.3f} um")
+        print(
+            f"droplets {stage:9s}: recall {d['recall']:.3f} precision {d['precision']:.3f} | all "
+            f"matched: centre rms {d['centre_rms_um']:.3f} um, "
+            f"radius bias {d['radius_bias_um']:+.3f} "
+            f"rms {d['radius_rms_um']:.3f} um | {d['whole_droplets']} whole: centre rms "
+            f"{d['whole_centre_rms_um']:.3f} um, radius rms {d['whole_radius_rms_um']:.3f} um"
+        )
     for tag in ("before", "after"):
         d = s[f"contacts_{tag}"]
-        line = (f"contacts {tag:6s}: {d['selected']} used ({d['selected_false_contacts']} not true "
-                f"contacts)")
+        line = (
+            f"contacts {tag:6s}: {d['selected']} used ({d['selected_false_contacts']} not true "
+            f"contacts)"
+        )
         if "area_mea_log_rms" in d:
-            line += (f" | A_mea - A_true bias {d['area_mea_bias_um2']:+.3f} rms "
-                     f"{d['area_mea_rms_um2']:.3f} um^2, ln(A_mea/A_true) bias {d['area_mea_log_bias']:+.3f} rms "
-                     f"{d['area_mea_log_rms']:.3f} | ln(A_cal/A_cal_true) bias "
-                     f"{d['area_cal_log_bias']:+.3f} rms {d['area_cal_log_rms']:.3f} | xi bias "
-                     f"{d['xi_bias_um']:+.4f} rms {d['xi_rms_um']:.4f} um")
+            line += (
+                f" | A_mea - A_true bias {d['area_mea_bias_um2']:+.3f} rms "
+                f"{d['area_mea_rms_um2']:.3f} um^2, "
+                f"ln(A_mea/A_true) bias {d['area_mea_log_bias']:+.3f} rms "
+                f"{d['area_mea_log_rms']:.3f} | ln(A_cal/A_cal_true) bias "
+                f"{d['area_cal_log_bias']:+.3f} rms {d['area_cal_log_rms']:.3f} | xi bias "
+                f"{d['xi_bias_um']:+.4f} rms {d['xi_rms_um']:.4f} um"
+            )
         print(line)
     L = s["law"]
-    print(f"law after annealing : b = {L['b']:.3f} (plant {s['plant']['b']}, error {L['b_error']:+.3f}), "
-          f"a = {L['a']:.3f} (plant {s['plant']['a']}, error {100 * L['a_relative_error']:+.1f} %)")
+    print(
+        f"law after annealing : b = {L['b']:.3f} "
+        f"(plant {s['plant']['b']}, error {L['b_error']:+.3f}), "
+        f"a = {L['a']:.3f} (plant {s['plant']['a']}, error {100 * L['a_relative_error']:+.1f} %)"
+    )
     if "law_before_annealing" in s:
         B = s["law_before_annealing"]
-        print(f"law before annealing: b = {B['b']:.3f} (error {B['b_error']:+.3f}), a = {B['a']:.3f} "
-              f"(error {100 * B['a_relative_error']:+.1f} %)")
+        print(
+            f"law before annealing: b = {B['b']:.3f} (error {B['b_error']:+.3f}), a = {B['a']:.3f} "
+            f"(error {100 * B['a_relative_error']:+.1f} %)"
+        )
 
 
 def cmd_plot(args):
     from .plot import plot_figures
 
-    paths = plot_figures(args.stack, args.law, args.output, results_path=args.results,
-                         voxel_size_um=args.voxel_size, slice_index=args.slice)
+    paths = plot_figures(
+        args.stack,
+        args.law,
+        args.output,
+        results_path=args.results,
+        voxel_size_um=args.voxel_size,
+        slice_index=args.slice,
+    )
     print("wrote " + ", ".join(paths))
 
 
@@ -190,8 +254,11 @@ def cmd_bench(args):
 
 
 def build_parser():
-    p = _Parser(prog="emulsion-fit", description="Confocal stacks of compressed emulsions to a "
-                "force-law file (Zhang & Makse 2005, Sec. II B).")
+    p = _Parser(
+        prog="emulsion-fit",
+        description="Confocal stacks of compressed emulsions to a "
+        "force-law file (Zhang & Makse 2005, Sec. II B).",
+    )
     p.add_argument("--version", action="version", version=__version__)
     sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
@@ -203,9 +270,15 @@ def build_parser():
     s.add_argument("--polydispersity", type=float, default=0.10)
     s.add_argument("--area-prefactor", type=_positive("area-prefactor"), default=2.67)
     s.add_argument("--area-exponent", type=_positive("area-exponent"), default=0.78)
-    s.add_argument("--area-scatter", type=float, default=0.10,
-                   help="standard deviation of ln(eps) in A_cal = a A_true^b eps")
-    s.add_argument("--voxel-size", type=_positive("voxel-size"), nargs=3, metavar=("DZ", "DY", "DX"))
+    s.add_argument(
+        "--area-scatter",
+        type=float,
+        default=0.10,
+        help="standard deviation of ln(eps) in A_cal = a A_true^b eps",
+    )
+    s.add_argument(
+        "--voxel-size", type=_positive("voxel-size"), nargs=3, metavar=("DZ", "DY", "DX")
+    )
     s.add_argument("--psf-sigma", type=_positive("psf-sigma"), nargs=3, metavar=("SZ", "SY", "SX"))
     s.add_argument("--photons-per-grey", type=float, default=4.0)
     s.add_argument("--read-noise-grey", type=float, default=2.0)
@@ -218,21 +291,46 @@ def build_parser():
     f.add_argument("stack", help="HDF5 (image, voxel_size_um) or multipage TIFF")
     f.add_argument("-o", "--output", required=True, help="law file to write (.json)")
     f.add_argument("--results", help="per-contact results (default: LAW.fit.h5)")
-    f.add_argument("--voxel-size", type=_positive("voxel-size"), nargs=3, metavar=("DZ", "DY", "DX"),
-                   help="micrometres; required for TIFF, overrides the HDF5 attribute")
-    f.add_argument("--psf-sigma", type=_positive("psf-sigma"), nargs=3, metavar=("SZ", "SY", "SX"),
-                   help="Gaussian PSF sigmas in um (default: file attribute, else 0.5 0.17 0.17)")
+    f.add_argument(
+        "--voxel-size",
+        type=_positive("voxel-size"),
+        nargs=3,
+        metavar=("DZ", "DY", "DX"),
+        help="micrometres; required for TIFF, overrides the HDF5 attribute",
+    )
+    f.add_argument(
+        "--psf-sigma",
+        type=_positive("psf-sigma"),
+        nargs=3,
+        metavar=("SZ", "SY", "SX"),
+        help="Gaussian PSF sigmas in um (default: file attribute, else 0.5 0.17 0.17)",
+    )
     f.add_argument("--sweeps", type=int, default=60, help="annealing sweeps (default 60)")
-    f.add_argument("--change-tolerance", type=_positive("change-tolerance"), default=0.05,
-                   help="keep contacts whose droplets' R and x changed by less than this fraction of R")
-    f.add_argument("--min-significance", type=float, default=5.0,
-                   help="log-log methods only: keep facets with A_mea >= this many noise sigmas")
+    f.add_argument(
+        "--change-tolerance",
+        type=_positive("change-tolerance"),
+        default=0.05,
+        help="keep contacts whose droplets' R and x changed by less than this fraction of R",
+    )
+    f.add_argument(
+        "--min-significance",
+        type=float,
+        default=5.0,
+        help="log-log methods only: keep facets with A_mea >= this many noise sigmas",
+    )
     f.add_argument("--facet-grey", type=_positive("facet-grey"), default=210.0)
     f.add_argument("--facet-thickness-um", type=_positive("facet-thickness-um"), default=0.4)
-    f.add_argument("--method", choices=["effective_variance", "moment", "deming", "ols"],
-                   default="effective_variance")
-    f.add_argument("--min-xi-um", type=float, default=0.05,
-                   help="keep contacts with half overlap xi >= this (effective_variance)")
+    f.add_argument(
+        "--method",
+        choices=["effective_variance", "moment", "deming", "ols"],
+        default="effective_variance",
+    )
+    f.add_argument(
+        "--min-xi-um",
+        type=float,
+        default=0.05,
+        help="keep contacts with half overlap xi >= this (effective_variance)",
+    )
     f.add_argument("--deming-ratio", type=_positive("deming-ratio"), default=1.0)
     f.add_argument("--bootstrap", type=int, default=1000)
     f.add_argument("--min-contacts", type=int, default=10)

@@ -12,17 +12,17 @@ brightness S = (I_facet - I_drop) t of a facet of thickness t:
 S is an imaging calibration (facet grey level, default 210 from the paper, and thickness);
 an error in it rescales every A_mea by one factor and so changes a, not b.
 """
+
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import math
+from dataclasses import dataclass
 
 import numba
 import numpy as np
 
-from .reconstruction import effective_sigma_um
 from .packing import overlapping_pairs
+from .reconstruction import effective_sigma_um
 from .synth import contact_geometry
 
 
@@ -70,8 +70,20 @@ class Contacts:
 
 
 @numba.njit(cache=True)
-def _integrate_cylinders(excess, image, mask, points, normals, rho_max, half_width, vox, sums,
-                         counts, n_saturated, n_outside):
+def _integrate_cylinders(
+    excess,
+    image,
+    mask,
+    points,
+    normals,
+    rho_max,
+    half_width,
+    vox,
+    sums,
+    counts,
+    n_saturated,
+    n_outside,
+):
     nz, ny, nx = excess.shape
     dims = (nz, ny, nx)
     for i in range(points.shape[0]):
@@ -98,7 +110,14 @@ def _integrate_cylinders(excess, image, mask, points, normals, rho_max, half_wid
                     qz, qy, qx = dz - s * n0, dy - s * n1, dx - s * n2
                     if qz * qz + qy * qy + qx * qx > rho_max[i] * rho_max[i]:
                         continue
-                    if iz < 0 or iy < 0 or ix < 0 or iz >= dims[0] or iy >= dims[1] or ix >= dims[2]:
+                    if (
+                        iz < 0
+                        or iy < 0
+                        or ix < 0
+                        or iz >= dims[0]
+                        or iy >= dims[1]
+                        or ix >= dims[2]
+                    ):
                         out += 1
                         continue
                     if not mask[iz, iy, ix]:
@@ -114,8 +133,9 @@ def _integrate_cylinders(excess, image, mask, points, normals, rho_max, half_wid
 
 
 @numba.njit(cache=True)
-def _match_cylinders(resid, template, image, points, normals, rho_max, half_width, vox, sum_rt,
-                     sum_tt):
+def _match_cylinders(
+    resid, template, image, points, normals, rho_max, half_width, vox, sum_rt, sum_tt
+):
     """Per cylinder: sum of resid * template and template^2 (matched filter)."""
     nz, ny, nx = resid.shape
     for i in range(points.shape[0]):
@@ -162,11 +182,21 @@ def match_facets(stack, contacts, residual, template):
     rt = np.zeros(P)
     tt = np.zeros(P)
     if P:
-        rho_max, half_width = _cylinders(stack, contacts.points_um, contacts.normals,
-                                         contacts.circle_radius_um)
-        _match_cylinders(residual.astype(np.float32), template.astype(np.float32), stack.image,
-                         np.ascontiguousarray(contacts.points_um), np.ascontiguousarray(contacts.normals),
-                         rho_max, half_width, np.asarray(stack.voxel_size_um, float), rt, tt)
+        rho_max, half_width = _cylinders(
+            stack, contacts.points_um, contacts.normals, contacts.circle_radius_um
+        )
+        _match_cylinders(
+            residual.astype(np.float32),
+            template.astype(np.float32),
+            stack.image,
+            np.ascontiguousarray(contacts.points_um),
+            np.ascontiguousarray(contacts.normals),
+            rho_max,
+            half_width,
+            np.asarray(stack.voxel_size_um, float),
+            rt,
+            tt,
+        )
     return rt, tt
 
 
@@ -198,7 +228,7 @@ def _mark_cylinders(mask, points, normals, rho_max, half_width, vox):
 
 def _cylinders(stack, points, normals, rc):
     sig2 = effective_sigma_um(stack.psf_sigma_um, stack.voxel_size_um) ** 2
-    sigma_n = np.sqrt(normals ** 2 @ sig2)
+    sigma_n = np.sqrt(normals**2 @ sig2)
     # largest in-plane variance (the in-plane direction closest to z)
     sig_in = np.sqrt(sig2[1:].max() + (sig2[0] - sig2[1:].max()) * (1 - normals[:, 0] ** 2))
     return np.maximum(rc, 0) + 3.0 * sig_in, 3.0 * sigma_n + 0.3
@@ -211,16 +241,24 @@ def facet_cylinder_mask(stack, centres_um, radii_um):
     pairs, _, _ = overlapping_pairs(c, r)
     mask = np.zeros(stack.shape, bool)
     if len(pairs):
-        points, normals, rc = contact_geometry(c[pairs[:, 0]], c[pairs[:, 1]], r[pairs[:, 0]],
-                                               r[pairs[:, 1]])
+        points, normals, rc = contact_geometry(
+            c[pairs[:, 0]], c[pairs[:, 1]], r[pairs[:, 0]], r[pairs[:, 1]]
+        )
         rho_max, half_width = _cylinders(stack, points, normals, rc)
-        _mark_cylinders(mask, np.ascontiguousarray(points), np.ascontiguousarray(normals),
-                        rho_max, half_width, np.asarray(stack.voxel_size_um, float))
+        _mark_cylinders(
+            mask,
+            np.ascontiguousarray(points),
+            np.ascontiguousarray(normals),
+            rho_max,
+            half_width,
+            np.asarray(stack.voxel_size_um, float),
+        )
     return mask
 
 
-def measure_contacts(stack, centres_um, radii_um, model, noise_grey, facet_sheet_grey_um,
-                     pairs=None, mask=None):
+def measure_contacts(
+    stack, centres_um, radii_um, model, noise_grey, facet_sheet_grey_um, pairs=None, mask=None
+):
     """Find overlapping pairs of reconstructed spheres and integrate their facets.
 
     Parameters
@@ -257,10 +295,22 @@ def measure_contacts(stack, centres_um, radii_um, model, noise_grey, facet_sheet
     P = len(pairs)
     if P == 0:
         z = np.zeros(0)
-        return Contacts(pairs.reshape(0, 2), z, z, z, z, z, z.astype(bool), z.astype(bool),
-                        np.zeros((0, 3)), np.zeros((0, 3)), z)
-    points, normals, rc = contact_geometry(c[pairs[:, 0]], c[pairs[:, 1]], r[pairs[:, 0]],
-                                           r[pairs[:, 1]])
+        return Contacts(
+            pairs.reshape(0, 2),
+            z,
+            z,
+            z,
+            z,
+            z,
+            z.astype(bool),
+            z.astype(bool),
+            np.zeros((0, 3)),
+            np.zeros((0, 3)),
+            z,
+        )
+    points, normals, rc = contact_geometry(
+        c[pairs[:, 0]], c[pairs[:, 1]], r[pairs[:, 0]], r[pairs[:, 1]]
+    )
     rho_max, half_width = _cylinders(stack, points, normals, rc)
     excess = stack.image.astype(np.float32) - model
     sums = np.zeros(P)
@@ -269,11 +319,33 @@ def measure_contacts(stack, centres_um, radii_um, model, noise_grey, facet_sheet
     n_out = np.zeros(P, np.int64)
     if mask is None:
         mask = np.ones(stack.shape, np.uint8)
-    _integrate_cylinders(excess, stack.image, mask.astype(np.uint8), np.ascontiguousarray(points),
-                         np.ascontiguousarray(normals), rho_max, half_width,
-                         np.asarray(stack.voxel_size_um, float), sums, counts, n_sat, n_out)
+    _integrate_cylinders(
+        excess,
+        stack.image,
+        mask.astype(np.uint8),
+        np.ascontiguousarray(points),
+        np.ascontiguousarray(normals),
+        rho_max,
+        half_width,
+        np.asarray(stack.voxel_size_um, float),
+        sums,
+        counts,
+        n_sat,
+        n_out,
+    )
     dv = stack.voxel_volume_um3
     area = sums * dv / facet_sheet_grey_um
     sigma = noise_grey * np.sqrt(np.maximum(counts, 1)) * dv / facet_sheet_grey_um
-    return Contacts(pairs, reduced, xi, np.pi * reduced * xi, area, sigma, n_out == 0, n_sat > 0,
-                    points, normals, rc)
+    return Contacts(
+        pairs,
+        reduced,
+        xi,
+        np.pi * reduced * xi,
+        area,
+        sigma,
+        n_out == 0,
+        n_sat > 0,
+        points,
+        normals,
+        rc,
+    )

@@ -3,6 +3,7 @@
 Every length is physical: the distance transform, the peak footprint and the region
 properties use the per-axis voxel size (anisotropic voxels, z coarser than x, y).
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -74,20 +75,23 @@ def estimate_grey_levels(stack):
     noise = float(1.4826 * np.median(np.abs(d - np.median(d))) / np.sqrt(2))
     sat = float(np.mean(img == 255))
     if drop - bg < 3 * max(noise, 1.0):
-        raise StackError(f"{where}: droplet/background contrast {drop - bg:.1f} grey levels is below "
-                         f"3x the noise ({noise:.1f}); no droplets to detect")
+        raise StackError(
+            f"{where}: droplet/background contrast {drop - bg:.1f} grey levels is below "
+            f"3x the noise ({noise:.1f}); no droplets to detect"
+        )
     return GreyLevels(bg, drop, max(noise, 0.5), sat)
 
 
 def _ellipsoid_footprint(radius_um, voxel_size_um):
     half = np.maximum(1, np.floor(radius_um / np.asarray(voxel_size_um))).astype(int)
-    zz, yy, xx = np.ogrid[-half[0]:half[0] + 1, -half[1]:half[1] + 1, -half[2]:half[2] + 1]
+    zz, yy, xx = np.ogrid[-half[0] : half[0] + 1, -half[1] : half[1] + 1, -half[2] : half[2] + 1]
     v = np.asarray(voxel_size_um)
-    return (zz * v[0]) ** 2 + (yy * v[1]) ** 2 + (xx * v[2]) ** 2 <= radius_um ** 2
+    return (zz * v[0]) ** 2 + (yy * v[1]) ** 2 + (xx * v[2]) ** 2 <= radius_um**2
 
 
-def detect_droplets(stack, levels=None, min_radius_um=1.0, max_radius_um=15.0,
-                    min_separation_um=2.0):
+def detect_droplets(
+    stack, levels=None, min_radius_um=1.0, max_radius_um=15.0, min_separation_um=2.0
+):
     """Detect droplets in a stack.
 
     Parameters
@@ -113,11 +117,18 @@ def detect_droplets(stack, levels=None, min_radius_um=1.0, max_radius_um=15.0,
     binary = ndimage.binary_fill_holes(binary)
     edt = ndimage.distance_transform_edt(binary, sampling=v)
     fp = _ellipsoid_footprint(min_separation_um, v)
-    peaks = peak_local_max(edt, footprint=fp, threshold_abs=0.5 * min_radius_um,
-                           exclude_border=False, labels=ndimage.label(binary)[0])
+    peaks = peak_local_max(
+        edt,
+        footprint=fp,
+        threshold_abs=0.5 * min_radius_um,
+        exclude_border=False,
+        labels=ndimage.label(binary)[0],
+    )
     if len(peaks) == 0:
-        raise StackError(f"{where}: no droplet of radius >= {min_radius_um} um found "
-                         f"(check voxel_size_um={v.tolist()})")
+        raise StackError(
+            f"{where}: no droplet of radius >= {min_radius_um} um found "
+            f"(check voxel_size_um={v.tolist()})"
+        )
     markers = np.zeros(stack.shape, np.int32)
     markers[tuple(peaks.T)] = np.arange(1, len(peaks) + 1)
     labels = watershed(-edt, markers, mask=binary).astype(np.int32)
@@ -145,9 +156,11 @@ def detect_droplets(stack, levels=None, min_radius_um=1.0, max_radius_um=15.0,
         # round droplets look round only with the right voxel size: elongated ones fit badly
         rel = float(np.median(fit_res[well] / fit_r[well]))
         if rel > 0.08:
-            raise StackError(f"{where}: droplet surfaces deviate from spheres by {100 * rel:.0f} % of "
-                             f"R (expected < 8 %); voxel_size_um={v.tolist()} is probably wrong "
-                             "(order is [dz, dy, dx], micrometres)")
+            raise StackError(
+                f"{where}: droplet surfaces deviate from spheres by {100 * rel:.0f} % of "
+                f"R (expected < 8 %); voxel_size_um={v.tolist()} is probably wrong "
+                "(order is [dz, dy, dx], micrometres)"
+            )
     ok = (n_pts >= 30) & (fit_r >= 0.5 * min_radius_um) & (fit_r <= max_radius_um)
     ok &= np.linalg.norm(fit_c - centres, axis=1) < np.maximum(fit_r, r_volume)
     if ok.sum() >= 3:
@@ -160,7 +173,7 @@ def detect_droplets(stack, levels=None, min_radius_um=1.0, max_radius_um=15.0,
     for a_i, i in enumerate(order):
         if not keep[i]:
             continue
-        for j in order[a_i + 1:]:
+        for j in order[a_i + 1 :]:
             if keep[j] and np.linalg.norm(centres[i] - centres[j]) < 0.5 * min(radii[i], radii[j]):
                 keep[j] = False
                 labels[labels == j + 1] = i + 1
@@ -169,8 +182,10 @@ def detect_droplets(stack, levels=None, min_radius_um=1.0, max_radius_um=15.0,
     if ref.any():
         med = float(np.median(radii[ref]))
         if not (min_radius_um <= med <= max_radius_um):
-            raise StackError(f"{where}: median droplet radius {med:.3g} um outside "
-                             f"[{min_radius_um}, {max_radius_um}] um; check voxel_size_um={v.tolist()}")
+            raise StackError(
+                f"{where}: median droplet radius {med:.3g} um outside "
+                f"[{min_radius_um}, {max_radius_um}] um; check voxel_size_um={v.tolist()}"
+            )
     remap = np.zeros(n + 1, np.int32)
     remap[idx[keep]] = np.arange(1, keep.sum() + 1)
     labels = remap[labels]
@@ -234,7 +249,7 @@ def fit_free_surfaces(labels, smooth, threshold, voxel_size_um, n_regions):
     pts, labs = pts[order], labs[order]
     bounds = np.concatenate([[0], np.cumsum(counts)])
     for k in range(n_regions):
-        p = pts[bounds[k]:bounds[k + 1]]
+        p = pts[bounds[k] : bounds[k + 1]]
         if len(p) < 10:
             continue
         A = np.hstack([2 * p, np.ones((len(p), 1))])

@@ -27,6 +27,7 @@ Estimators (x = ln A_mea, y = ln A_cal, y = ln a + b x):
 
 Confidence intervals are percentile intervals of a bootstrap over contacts.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -55,13 +56,14 @@ def _effective_variance_fit(A_m, A_c, sA, sAc, start=None, n_iter=6):
         # solve (quasi-likelihood); letting v depend on the parameters inside the solve biases
         # mu upwards (larger mu, larger v, smaller chi^2), i.e. a low by ~1 %
         mu0 = np.exp((np.log(A_c) - la) / b)
-        v0 = sA ** 2 + s2 * mu0 ** 2 + (mu0 / (b * A_c)) ** 2 * sAc ** 2
+        v0 = sA**2 + s2 * mu0**2 + (mu0 / (b * A_c)) ** 2 * sAc**2
         sq = np.sqrt(v0)
 
         def resid(p, sq=sq):
             bb, ll = p
             mu = np.exp((np.log(A_c) - ll) / bb)
             return (A_m - mu) / sq
+
         sol = least_squares(resid, [b, la], bounds=([0.2, -10], [5.0, 10]), x_scale=[0.1, 0.1])
         b, la = sol.x
         mu = np.exp((np.log(A_c) - la) / b)
@@ -69,7 +71,7 @@ def _effective_variance_fit(A_m, A_c, sA, sAc, start=None, n_iter=6):
         lo, hi = 0.0, 4.0
         for _k in range(40):
             mid = 0.5 * (lo + hi)
-            v = sA ** 2 + mid * mu ** 2 + (mu / (b * A_c)) ** 2 * sAc ** 2
+            v = sA**2 + mid * mu**2 + (mu / (b * A_c)) ** 2 * sAc**2
             if np.sum((A_m - mu) ** 2 / v) > len(A_m) - 2:
                 lo = mid
             else:
@@ -126,20 +128,37 @@ class PowerLawFit:
     @property
     def at_bound(self):
         """True if the exponent sits on the estimator's bound (0.2 or 5): no usable fit."""
-        return self.method == "effective_variance" and not (0.2 + 1e-6 < self.area_exponent < 5.0 - 1e-6)
+        return self.method == "effective_variance" and not (
+            0.2 + 1e-6 < self.area_exponent < 5.0 - 1e-6
+        )
 
     def as_dict(self):
-        return dict(area_prefactor=self.area_prefactor, area_exponent=self.area_exponent,
-                    at_bound=self.at_bound,
-                    relative_scatter=self.options.get("relative_scatter"),
-                    ci_area_prefactor=list(self.ci_area_prefactor),
-                    ci_area_exponent=list(self.ci_area_exponent), n_contacts=self.n_contacts,
-                    residual_rms=self.residual_rms, method=self.method, level=self.level)
+        return dict(
+            area_prefactor=self.area_prefactor,
+            area_exponent=self.area_exponent,
+            at_bound=self.at_bound,
+            relative_scatter=self.options.get("relative_scatter"),
+            ci_area_prefactor=list(self.ci_area_prefactor),
+            ci_area_exponent=list(self.ci_area_exponent),
+            n_contacts=self.n_contacts,
+            residual_rms=self.residual_rms,
+            method=self.method,
+            level=self.level,
+        )
 
 
-def fit_power_law(area_mea_um2, area_cal_um2, sigma_area_mea_um2=None, method="effective_variance",
-                  deming_ratio=1.0, n_bootstrap=1000, level=0.95, seed=0, min_contacts=5,
-                  sigma_area_cal_um2=None):
+def fit_power_law(
+    area_mea_um2,
+    area_cal_um2,
+    sigma_area_mea_um2=None,
+    method="effective_variance",
+    deming_ratio=1.0,
+    n_bootstrap=1000,
+    level=0.95,
+    seed=0,
+    min_contacts=5,
+    sigma_area_cal_um2=None,
+):
     """Fit A_cal = a A_mea^b.
 
     Parameters
@@ -168,15 +187,21 @@ def fit_power_law(area_mea_um2, area_cal_um2, sigma_area_mea_um2=None, method="e
     if A_m.shape != A_c.shape:
         raise StackError("fit: area_mea and area_cal differ in length")
     n_all = len(A_m)
-    sA_all = np.zeros(n_all) if sigma_area_mea_um2 is None else np.asarray(sigma_area_mea_um2, float)
-    sAc_all = np.zeros(n_all) if sigma_area_cal_um2 is None else np.asarray(sigma_area_cal_um2, float)
+    sA_all = (
+        np.zeros(n_all) if sigma_area_mea_um2 is None else np.asarray(sigma_area_mea_um2, float)
+    )
+    sAc_all = (
+        np.zeros(n_all) if sigma_area_cal_um2 is None else np.asarray(sigma_area_cal_um2, float)
+    )
     if method == "effective_variance":
         ok = np.isfinite(A_m) & np.isfinite(A_c) & (A_c > 0)
     else:
         ok = np.isfinite(A_m) & np.isfinite(A_c) & (A_m > 0) & (A_c > 0)
     if ok.sum() < min_contacts:
-        raise StackError(f"fit: {int(ok.sum())} usable contacts (positive A_mea and A_cal); "
-                         f"need at least {min_contacts}")
+        raise StackError(
+            f"fit: {int(ok.sum())} usable contacts (positive A_mea and A_cal); "
+            f"need at least {min_contacts}"
+        )
     A_m, A_c, sA, sAc = A_m[ok], A_c[ok], sA_all[ok], sAc_all[ok]
     if np.ptp(A_c) == 0 or np.ptp(A_m) == 0:
         raise StackError("fit: all areas are equal; the exponent is undetermined")
@@ -190,12 +215,13 @@ def fit_power_law(area_mea_um2, area_cal_um2, sigma_area_mea_um2=None, method="e
         # mu is the mean facet area; with lognormal scatter s the plant's median law has
         # ln a_median = ln a_mean + b s^2 / 2
         b, c0, scatter = _effective_variance_fit(A_m, A_c, sA, sAc)
-        c0 += b * scatter ** 2 / 2
+        c0 += b * scatter**2 / 2
         for k in range(n_bootstrap):
             idx = rng.integers(0, n, n)
-            bb, cc, ss = _effective_variance_fit(A_m[idx], A_c[idx], sA[idx], sAc[idx],
-                                                 start=(b, c0), n_iter=2)
-            boots[k] = bb, cc + bb * ss ** 2 / 2
+            bb, cc, ss = _effective_variance_fit(
+                A_m[idx], A_c[idx], sA[idx], sAc[idx], start=(b, c0), n_iter=2
+            )
+            boots[k] = bb, cc + bb * ss**2 / 2
         ok_log = A_m > 0
         x, y = np.log(A_m[ok_log]), np.log(A_c[ok_log])
     else:
@@ -213,11 +239,24 @@ def fit_power_law(area_mea_um2, area_cal_um2, sigma_area_mea_um2=None, method="e
     with np.errstate(over="ignore", divide="ignore", invalid="ignore"):
         bb = boots[:, 0]
         n_s = np.where(bb > 0, 1.0 / np.where(bb > 0, bb, 1.0), np.inf)
-        c_s = np.where(bb > 0, np.exp(np.clip((np.log(np.pi) - boots[:, 1]) * n_s, -700, 700)), np.inf)
+        c_s = np.where(
+            bb > 0, np.exp(np.clip((np.log(np.pi) - boots[:, 1]) * n_s, -700, 700)), np.inf
+        )
     c_ci = tuple(np.percentile(c_s, q))
     n_ci = tuple(np.percentile(n_s, q))
     resid = y - (c0 + b * x)
-    return PowerLawFit(float(np.exp(c0)), float(b), a_ci, b_ci, c_ci, n_ci, float(level), int(n),
-                       float(np.sqrt(np.mean(resid ** 2))), method,
-                       dict(deming_ratio=deming_ratio, n_bootstrap=n_bootstrap, seed=seed,
-                            relative_scatter=scatter))
+    return PowerLawFit(
+        float(np.exp(c0)),
+        float(b),
+        a_ci,
+        b_ci,
+        c_ci,
+        n_ci,
+        float(level),
+        int(n),
+        float(np.sqrt(np.mean(resid**2))),
+        method,
+        dict(
+            deming_ratio=deming_ratio, n_bootstrap=n_bootstrap, seed=seed, relative_scatter=scatter
+        ),
+    )

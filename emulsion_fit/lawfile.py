@@ -7,6 +7,7 @@ A_cal = a A_mea^b (Eq. 7):
 
 with l = ``length_unit_m`` the length unit of the fit (1e-6 m for areas in um^2).
 """
+
 from __future__ import annotations
 
 import datetime as _dt
@@ -32,9 +33,19 @@ def derived_force_parameters(area_prefactor, area_exponent):
     return (math.pi / a) ** n, n, n - 1.0
 
 
-def law_from_fit(area_prefactor, area_exponent, n_contacts, ci_area_prefactor, ci_area_exponent,
-                 level, provenance, length_unit_m=1e-6, ci_force_prefactor=None,
-                 ci_force_exponent=None, extra=None):
+def law_from_fit(
+    area_prefactor,
+    area_exponent,
+    n_contacts,
+    ci_area_prefactor,
+    ci_area_exponent,
+    level,
+    provenance,
+    length_unit_m=1e-6,
+    ci_force_prefactor=None,
+    ci_force_exponent=None,
+    extra=None,
+):
     """Assemble a law-file dictionary from a fit.
 
     Parameters
@@ -57,8 +68,11 @@ def law_from_fit(area_prefactor, area_exponent, n_contacts, ci_area_prefactor, c
     if ci_force_exponent is None:
         ci_force_exponent = sorted(1.0 / np.asarray(ci_area_exponent, float))
     if ci_force_prefactor is None:
-        corners = [derived_force_parameters(aa, bb)[0] for aa in ci_area_prefactor
-                   for bb in ci_area_exponent]
+        corners = [
+            derived_force_parameters(aa, bb)[0]
+            for aa in ci_area_prefactor
+            for bb in ci_area_exponent
+        ]
         ci_force_prefactor = [min(corners), max(corners)]
     prov = {"input_file": None, "input_sha256": None, "options": {}}
     prov.update(provenance)
@@ -91,7 +105,8 @@ def law_from_fit(area_prefactor, area_exponent, n_contacts, ci_area_prefactor, c
 
 
 def validate_law(law, where="<law>"):
-    """Check a law dictionary against docs/law_file.md; raise :class:`StackError` if it breaks it."""
+    """Check a law dictionary against docs/law_file.md; raise :class:`StackError` if not."""
+
     def bad(field, msg):
         raise StackError(f"{where}: field '{field}' {msg}")
 
@@ -101,8 +116,14 @@ def validate_law(law, where="<law>"):
         bad("format_version", f"must be {FORMAT_VERSION}, got {law.get('format_version')!r}")
     if law.get("law") != LAW:
         bad("law", f"must be {LAW!r}, got {law.get('law')!r}")
-    for k in ("area_prefactor", "area_exponent", "force_prefactor", "force_exponent",
-              "radius_exponent", "length_unit_m"):
+    for k in (
+        "area_prefactor",
+        "area_exponent",
+        "force_prefactor",
+        "force_exponent",
+        "radius_exponent",
+        "length_unit_m",
+    ):
         v = law.get(k)
         if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v):
             bad(k, f"must be a finite number, got {v!r}")
@@ -118,7 +139,10 @@ def validate_law(law, where="<law>"):
             bad(k, f"= {law[k]} disagrees with area_prefactor/area_exponent (expected {ref})")
     lo, hi = FORCE_EXPONENT_RANGE
     if not (lo <= law["force_exponent"] <= hi):
-        bad("force_exponent", f"= {law['force_exponent']:.4g} outside the allowed range [{lo}, {hi}]")
+        bad(
+            "force_exponent",
+            f"= {law['force_exponent']:.4g} outside the allowed range [{lo}, {hi}]",
+        )
     ci = law.get("confidence_intervals")
     if not isinstance(ci, dict):
         bad("confidence_intervals", "must be an object")
@@ -161,9 +185,14 @@ def force_N(law, sigma_N_per_m, reduced_radius_m, xi_m):
     reduced_radius_m, xi_m : float or ndarray
         R = 2 R1 R2/(R1 + R2) and half overlap, metres.
     """
-    l = law["length_unit_m"]
+    unit = law["length_unit_m"]
     xi = np.asarray(xi_m, float)
     pos = np.clip(xi, 0, None)
-    f = (law["force_prefactor"] * sigma_N_per_m * l * (np.asarray(reduced_radius_m) / l)
-         ** law["radius_exponent"] * (pos / l) ** law["force_exponent"])
+    f = (
+        law["force_prefactor"]
+        * sigma_N_per_m
+        * unit
+        * (np.asarray(reduced_radius_m) / unit) ** law["radius_exponent"]
+        * (pos / unit) ** law["force_exponent"]
+    )
     return np.where(xi > 0, f, 0.0)

@@ -6,6 +6,7 @@ on the harmonic overlap energy E = sum_pairs (R_i + R_j - d_ij)^2 / 2 until the 
 net force is below ``force_tol_um`` times the mean overlap. Above jamming (phi_c ~ 0.64)
 the relaxed packing keeps overlaps that grow with phi - phi_c: these are the contacts.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -18,13 +19,20 @@ def draw_radii(n, mean_radius_um, polydispersity, rng):
     """Radii from a lognormal with the given mean and relative standard deviation."""
     if polydispersity <= 0:
         return np.full(n, float(mean_radius_um))
-    s2 = np.log1p(polydispersity ** 2)
+    s2 = np.log1p(polydispersity**2)
     mu = np.log(mean_radius_um) - s2 / 2
     return np.exp(rng.normal(mu, np.sqrt(s2), n))
 
 
-def make_packing(box_length_um, volume_fraction, mean_radius_um=3.4, polydispersity=0.1,
-                 seed=0, max_iterations=20000, force_tol=1e-3):
+def make_packing(
+    box_length_um,
+    volume_fraction,
+    mean_radius_um=3.4,
+    polydispersity=0.1,
+    seed=0,
+    max_iterations=20000,
+    force_tol=1e-3,
+):
     """Relaxed, overlapping sphere packing in a periodic cube.
 
     Parameters
@@ -54,20 +62,22 @@ def make_packing(box_length_um, volume_fraction, mean_radius_um=3.4, polydispers
         raise StackError(f"volume_fraction={volume_fraction} must lie in (0.05, 0.95)")
     rng = np.random.default_rng(seed)
     L = float(box_length_um)
-    v_box = L ** 3
-    v_mean = 4 / 3 * np.pi * mean_radius_um ** 3 * (1 + 3 * polydispersity ** 2)
+    v_box = L**3
+    v_mean = 4 / 3 * np.pi * mean_radius_um**3 * (1 + 3 * polydispersity**2)
     n = max(1, int(round(volume_fraction * v_box / v_mean)))
     radii = draw_radii(n, mean_radius_um, polydispersity, rng)
     # rescale so that the nominal volume fraction is exact
-    radii *= (volume_fraction * v_box / (4 / 3 * np.pi * np.sum(radii ** 3))) ** (1 / 3)
+    radii *= (volume_fraction * v_box / (4 / 3 * np.pi * np.sum(radii**3))) ** (1 / 3)
     x = rng.uniform(0, L, (n, 3))
     if n == 1:
         return x, radii, {"iterations": 0, "max_force": 0.0, "mean_overlap_um": 0.0}
 
     # a pair must not touch through two periodic images: L > 2 (R_i + R_j)
     if L <= 4 * radii.max():
-        raise StackError(f"box_length_um={L} is too small for radii up to {radii.max():.2f} um; "
-                         "need box_length_um > 4 R_max")
+        raise StackError(
+            f"box_length_um={L} is too small for radii up to {radii.max():.2f} um; "
+            "need box_length_um > 4 R_max"
+        )
     skin = min(0.3 * mean_radius_um, 0.99 * (L / 2 - 2 * radii.max()))
     cutoff = 2 * radii.max() + skin
 
@@ -121,8 +131,15 @@ def make_packing(box_length_um, volume_fraction, mean_radius_um=3.4, polydispers
             n_pos = 0
         v += dt * f
         x = (x + dt * v) % L
-    return x, radii, {"iterations": it, "max_force": float(fmax),
-                      "mean_overlap_um": float(ov.mean()) if ov.size else 0.0}
+    return (
+        x,
+        radii,
+        {
+            "iterations": it,
+            "max_force": float(fmax),
+            "mean_overlap_um": float(ov.mean()) if ov.size else 0.0,
+        },
+    )
 
 
 def window_copies(centres_um, radii_um, box_length_um, margin_um):
@@ -147,10 +164,16 @@ def window_copies(centres_um, radii_um, box_length_um, margin_um):
                 reach = radii_um + margin_um
                 ok = np.all((c + reach[:, None] > 0) & (c - reach[:, None] < L), axis=1)
                 idx = np.nonzero(ok)[0]
-                out_c.append(c[idx]); out_r.append(radii_um[idx]); out_s.append(idx)
+                out_c.append(c[idx])
+                out_r.append(radii_um[idx])
+                out_s.append(idx)
                 out_k.append(np.repeat(s[None], idx.size, axis=0))
-    return (np.concatenate(out_c), np.concatenate(out_r), np.concatenate(out_s),
-            np.concatenate(out_k))
+    return (
+        np.concatenate(out_c),
+        np.concatenate(out_r),
+        np.concatenate(out_s),
+        np.concatenate(out_k),
+    )
 
 
 def overlapping_pairs(centres_um, radii_um):

@@ -5,6 +5,7 @@ detected droplets ("before annealing", Fig. 2 inset) and with the annealed dropl
 (Fig. 2 main panel, keeping contacts whose droplets moved and changed radius by less than
 ``change_tolerance`` of their radius), and returns both fits.
 """
+
 from __future__ import annotations
 
 import json
@@ -96,14 +97,29 @@ def _sigma_xi(contacts, cov):
         return np.zeros(len(contacts.pairs))
     i, j = contacts.pairs[:, 0], contacts.pairs[:, 1]
     n = contacts.normals
-    var = (cov[i, 3, 3] + cov[j, 3, 3] + np.einsum("pa,pab,pb->p", n, cov[i, :3, :3], n)
-           + np.einsum("pa,pab,pb->p", n, cov[j, :3, :3], n)) / 4
+    var = (
+        cov[i, 3, 3]
+        + cov[j, 3, 3]
+        + np.einsum("pa,pab,pb->p", n, cov[i, :3, :3], n)
+        + np.einsum("pa,pab,pb->p", n, cov[j, :3, :3], n)
+    ) / 4
     return np.sqrt(np.clip(var, 0, None))
 
 
-def _measure(stack, centres, radii, weight, noise, facet_grey, facet_thickness_um, rounds=2,
-             levels_margin_um=2.0, inner_occupancy=0.8, matched_rounds=2,
-             min_template_area_um2=0.05):
+def _measure(
+    stack,
+    centres,
+    radii,
+    weight,
+    noise,
+    facet_grey,
+    facet_thickness_um,
+    rounds=2,
+    levels_margin_um=2.0,
+    inner_occupancy=0.8,
+    matched_rounds=2,
+    min_template_area_um2=0.05,
+):
     """Facet areas against the exact sphere-union model (2x supersampled).
 
     1. Grey levels by least squares on ``weight`` voxels outside every contact's integration
@@ -120,15 +136,26 @@ def _measure(stack, centres, radii, weight, noise, facet_grey, facet_thickness_u
     from .contacts import facet_cylinder_mask
     from .synth import contact_geometry
 
-    occ = render_image_model(stack.shape, stack.voxel_size_um, stack.psf_sigma_um, centres,
-                             radii, 0.0, 1.0, supersample=2)
+    occ = render_image_model(
+        stack.shape,
+        stack.voxel_size_um,
+        stack.psf_sigma_um,
+        centres,
+        radii,
+        0.0,
+        1.0,
+        supersample=2,
+    )
     w = weight.astype(bool) & ~facet_cylinder_mask(stack, centres, radii)
     # droplets cut by the border are reconstructed worst: fit the levels away from it
     margin = np.floor(levels_margin_um / np.asarray(stack.voxel_size_um)).astype(int)
     if np.all(2 * margin < np.asarray(stack.shape) - 4):
         inner = np.zeros(stack.shape, bool)
-        inner[margin[0]:stack.shape[0] - margin[0], margin[1]:stack.shape[1] - margin[1],
-              margin[2]:stack.shape[2] - margin[2]] = True
+        inner[
+            margin[0] : stack.shape[0] - margin[0],
+            margin[1] : stack.shape[1] - margin[1],
+            margin[2] : stack.shape[2] - margin[2],
+        ] = True
         if (w & inner).sum() >= 1000:
             w &= inner
     if w.sum() < 100:
@@ -137,8 +164,10 @@ def _measure(stack, centres, radii, weight, noise, facet_grey, facet_thickness_u
     (bg, contrast), *_ = np.linalg.lstsq(A, stack.image[w].astype(np.float64), rcond=None)
     sheet = (facet_grey - (bg + contrast)) * facet_thickness_um
     if sheet <= 0:
-        raise StackError(f"{stack.path or '<memory>'}: facet_grey={facet_grey} must exceed the "
-                         f"droplet grey level {bg + contrast:.1f}")
+        raise StackError(
+            f"{stack.path or '<memory>'}: facet_grey={facet_grey} must exceed the "
+            f"droplet grey level {bg + contrast:.1f}"
+        )
     model = (bg + contrast * occ).astype(np.float32)
     # integrate only deep inside the union (occ > inner_occupancy): there a radius error of a
     # few nm does not change the model, whereas on the droplet surfaces that cross a cylinder it
@@ -155,15 +184,32 @@ def _measure(stack, centres, radii, weight, noise, facet_grey, facet_thickness_u
         if not ok.any() and not matched:
             break
         fp = con.pairs if matched else con.pairs[ok]
-        pts, nrm, _ = contact_geometry(centres[fp[:, 0]], centres[fp[:, 1]], radii[fp[:, 0]],
-                                       radii[fp[:, 1]])
+        pts, nrm, _ = contact_geometry(
+            centres[fp[:, 0]], centres[fp[:, 1]], radii[fp[:, 0]], radii[fp[:, 1]]
+        )
         # the matched filter needs a template for every contact: faint ones get a small disc
-        a_model = np.clip(con.area_mea_um2, min_template_area_um2, None) if matched \
+        a_model = (
+            np.clip(con.area_mea_um2, min_template_area_um2, None)
+            if matched
             else con.area_mea_um2[ok]
-        fac = render_image_model(stack.shape, stack.voxel_size_um, stack.psf_sigma_um,
-                                 np.zeros((0, 3)), np.zeros(0), 0.0, 0.0, 1.0,
-                                 dict(points_um=pts, normals=nrm, radii_um=np.sqrt(a_model / np.pi),
-                                      thickness_um=facet_thickness_um), supersample=2)
+        )
+        fac = render_image_model(
+            stack.shape,
+            stack.voxel_size_um,
+            stack.psf_sigma_um,
+            np.zeros((0, 3)),
+            np.zeros(0),
+            0.0,
+            0.0,
+            1.0,
+            dict(
+                points_um=pts,
+                normals=nrm,
+                radii_um=np.sqrt(a_model / np.pi),
+                thickness_um=facet_thickness_um,
+            ),
+            supersample=2,
+        )
         fac_grey = ((facet_grey - bg - contrast) * fac).astype(np.float32)
         if matched:
             from .contacts import match_facets
@@ -178,13 +224,16 @@ def _measure(stack, centres, radii, weight, noise, facet_grey, facet_thickness_u
             continue
         # fraction of each facet's blurred signal that the inner mask keeps (model facets)
         zero = np.zeros(stack.shape, np.float32)
-        f_in = measure_contacts(stack, centres, radii, zero - fac_grey, 1.0, sheet,
-                                pairs=con.pairs, mask=inner).area_mea_um2
-        f_all = measure_contacts(stack, centres, radii, zero - fac_grey, 1.0, sheet,
-                                 pairs=con.pairs).area_mea_um2
+        f_in = measure_contacts(
+            stack, centres, radii, zero - fac_grey, 1.0, sheet, pairs=con.pairs, mask=inner
+        ).area_mea_um2
+        f_all = measure_contacts(
+            stack, centres, radii, zero - fac_grey, 1.0, sheet, pairs=con.pairs
+        ).area_mea_um2
         capture = np.where(f_all > 1e-6, np.clip(f_in / np.maximum(f_all, 1e-12), 0.3, 1.0), 1.0)
-        upd = measure_contacts(stack, centres, radii, model + fac_grey, noise, sheet,
-                               pairs=con.pairs, mask=inner)
+        upd = measure_contacts(
+            stack, centres, radii, model + fac_grey, noise, sheet, pairs=con.pairs, mask=inner
+        )
         prev = np.where(ok, con.area_mea_um2, 0.0)
         con.area_mea_um2 = prev + upd.area_mea_um2 / capture
         con.area_sigma_um2 = upd.area_sigma_um2 / capture
@@ -222,28 +271,42 @@ def fit_stack(stack, progress=True, **options):
     t = time.perf_counter()
     levels = estimate_grey_levels(stack)
     if levels.saturated_fraction > 0.05:
-        raise StackError(f"{where}: {100 * levels.saturated_fraction:.1f} % of voxels are saturated "
-                         "(255); allowed <= 5 %; re-acquire with a lower gain")
-    drops = detect_droplets(stack, levels, opt["min_radius_um"], opt["max_radius_um"],
-                            opt["min_separation_um"])
+        raise StackError(
+            f"{where}: {100 * levels.saturated_fraction:.1f} % of voxels are saturated "
+            "(255); allowed <= 5 %; re-acquire with a lower gain"
+        )
+    drops = detect_droplets(
+        stack, levels, opt["min_radius_um"], opt["max_radius_um"], opt["min_separation_um"]
+    )
     times["detection_s"] = time.perf_counter() - t
     c0, r0 = drops.centres_um, drops.radii_um
     n_drop = len(r0)
     if n_drop < 2:
-        raise StackError(f"{where}: {n_drop} droplet detected; a contact needs two, no law can be fitted")
+        raise StackError(
+            f"{where}: {n_drop} droplet detected; a contact needs two, no law can be fitted"
+        )
 
     t = time.perf_counter()
     from .annealing import weight_map
 
     w0 = weight_map(stack, levels)
-    before, levels_before = _measure(stack, c0, r0, w0, levels.noise, opt["facet_grey"],
-                                     opt["facet_thickness_um"])
+    before, levels_before = _measure(
+        stack, c0, r0, w0, levels.noise, opt["facet_grey"], opt["facet_thickness_um"]
+    )
     sel_before = _select(before, opt)
     times["contacts_before_s"] = time.perf_counter() - t
 
-    res = anneal(stack, c0, r0, levels, n_sweeps=opt["n_sweeps"],
-                 temperature_start=opt["temperature_start"],
-                 temperature_end=opt["temperature_end"], seed=opt["seed"], progress=progress)
+    res = anneal(
+        stack,
+        c0,
+        r0,
+        levels,
+        n_sweeps=opt["n_sweeps"],
+        temperature_start=opt["temperature_start"],
+        temperature_end=opt["temperature_end"],
+        seed=opt["seed"],
+        progress=progress,
+    )
     times["annealing_s"] = res.wall_time_s
     # Gauss-Newton polish against the exact forward model, first spheres only, then with the
     # measured facets in the model (their blurred tails otherwise pull the droplets together)
@@ -256,66 +319,121 @@ def fit_stack(stack, progress=True, **options):
         c1, r1, h = polish_exact(stack, c1, r1, res.weight, n_iterations=opt["polish_iterations"])
         polish_hist += h
         for _ in range(opt["facet_rounds"]):
-            prov, _lv = _measure(stack, c1, r1, res.weight, levels.noise, opt["facet_grey"],
-                                 opt["facet_thickness_um"])
+            prov, _lv = _measure(
+                stack,
+                c1,
+                r1,
+                res.weight,
+                levels.noise,
+                opt["facet_grey"],
+                opt["facet_thickness_um"],
+            )
             ok = prov.area_mea_um2 > 0
-            c1, r1, h, cov = polish_exact(stack, c1, r1, res.weight,
-                                          n_iterations=opt["polish_iterations"],
-                                          facet_pairs=prov.pairs[ok],
-                                          facet_areas_um2=prov.area_mea_um2[ok],
-                                          facet_grey=opt["facet_grey"],
-                                          facet_thickness_um=opt["facet_thickness_um"],
-                                          return_covariance=True)
+            c1, r1, h, cov = polish_exact(
+                stack,
+                c1,
+                r1,
+                res.weight,
+                n_iterations=opt["polish_iterations"],
+                facet_pairs=prov.pairs[ok],
+                facet_areas_um2=prov.area_mea_um2[ok],
+                facet_grey=opt["facet_grey"],
+                facet_thickness_um=opt["facet_thickness_um"],
+                return_covariance=True,
+            )
             polish_hist += h
     elif opt["correct_radius_bias"]:
         bias = radius_bias_um(stack.voxel_size_um, stack.psf_sigma_um, float(np.median(r1)))
         r1 = r1 - bias
     times["polish_s"] = time.perf_counter() - t
     t = time.perf_counter()
-    after, levels_after = _measure(stack, c1, r1, res.weight, levels.noise, opt["facet_grey"],
-                                   opt["facet_thickness_um"])
+    after, levels_after = _measure(
+        stack, c1, r1, res.weight, levels.noise, opt["facet_grey"], opt["facet_thickness_um"]
+    )
     dr = np.abs(r1 - r0) / r0
     dx = np.linalg.norm(c1 - c0, axis=1) / r0
     stable = (dr < opt["change_tolerance"]) & (dx < opt["change_tolerance"])
-    stable_pair = stable[after.pairs[:, 0]] & stable[after.pairs[:, 1]] if len(after.pairs) else \
-        np.zeros(0, bool)
+    stable_pair = (
+        stable[after.pairs[:, 0]] & stable[after.pairs[:, 1]]
+        if len(after.pairs)
+        else np.zeros(0, bool)
+    )
     sigma_xi = _sigma_xi(after, cov)
     sel_after = _select(after, opt, stable_pair)
     times["contacts_after_s"] = time.perf_counter() - t
-    counts = dict(droplets=int(n_drop), droplets_cut_by_border=int(drops.cut_by_border.sum()),
-                  candidates_before=int(len(before.pairs)), selected_before=int(sel_before.sum()),
-                  candidates_after=int(len(after.pairs)), selected_after=int(sel_after.sum()),
-                  rejected_changed=int((~stable_pair).sum()),
-                  rejected_border=int((~after.inside).sum()),
-                  rejected_saturated=int(after.saturated.sum()),
-                  rejected_small_xi=int((after.xi_um < opt["min_xi_um"]).sum()),
-                  rejected_faint=int((after.significance < opt["min_significance"]).sum())
-                  if opt["method"] != "effective_variance" else 0)
+    counts = dict(
+        droplets=int(n_drop),
+        droplets_cut_by_border=int(drops.cut_by_border.sum()),
+        candidates_before=int(len(before.pairs)),
+        selected_before=int(sel_before.sum()),
+        candidates_after=int(len(after.pairs)),
+        selected_after=int(sel_after.sum()),
+        rejected_changed=int((~stable_pair).sum()),
+        rejected_border=int((~after.inside).sum()),
+        rejected_saturated=int(after.saturated.sum()),
+        rejected_small_xi=int((after.xi_um < opt["min_xi_um"]).sum()),
+        rejected_faint=int((after.significance < opt["min_significance"]).sum())
+        if opt["method"] != "effective_variance"
+        else 0,
+    )
     if sel_after.sum() < opt["min_contacts"]:
-        raise StackError(f"{where}: {int(sel_after.sum())} usable contacts after annealing "
-                         f"(of {len(after.pairs)} overlapping pairs; {counts['rejected_small_xi']} with "
-                         f"xi < {opt['min_xi_um']} um, {counts['rejected_faint']} faint, "
-                         f"{counts['rejected_border']} at the border, {counts['rejected_saturated']} "
-                         f"saturated); need min_contacts={opt['min_contacts']}; no law written")
-    fit_kw = dict(method=opt["method"], deming_ratio=opt["deming_ratio"],
-                  n_bootstrap=opt["n_bootstrap"], level=opt["level"], seed=opt["seed"])
+        raise StackError(
+            f"{where}: {int(sel_after.sum())} usable contacts after annealing "
+            f"(of {len(after.pairs)} overlapping pairs; {counts['rejected_small_xi']} with "
+            f"xi < {opt['min_xi_um']} um, {counts['rejected_faint']} faint, "
+            f"{counts['rejected_border']} at the border, {counts['rejected_saturated']} "
+            f"saturated); need min_contacts={opt['min_contacts']}; no law written"
+        )
+    fit_kw = dict(
+        method=opt["method"],
+        deming_ratio=opt["deming_ratio"],
+        n_bootstrap=opt["n_bootstrap"],
+        level=opt["level"],
+        seed=opt["seed"],
+    )
     sigma_cal = after.area_cal_um2 * sigma_xi / np.maximum(after.xi_um, 1e-9)
     after.area_cal_sigma_um2 = sigma_cal
-    fit_after = fit_power_law(after.area_mea_um2[sel_after], after.area_cal_um2[sel_after],
-                              after.area_sigma_um2[sel_after],
-                              sigma_area_cal_um2=sigma_cal[sel_after], **fit_kw)
+    fit_after = fit_power_law(
+        after.area_mea_um2[sel_after],
+        after.area_cal_um2[sel_after],
+        after.area_sigma_um2[sel_after],
+        sigma_area_cal_um2=sigma_cal[sel_after],
+        **fit_kw,
+    )
     fit_before = None
     if sel_before.sum() >= 5:
         try:  # the comparison must not cost the law: a degenerate fit before annealing is None
-            fit_before = fit_power_law(before.area_mea_um2[sel_before],
-                                       before.area_cal_um2[sel_before],
-                                       before.area_sigma_um2[sel_before], **fit_kw)
+            fit_before = fit_power_law(
+                before.area_mea_um2[sel_before],
+                before.area_cal_um2[sel_before],
+                before.area_sigma_um2[sel_before],
+                **fit_kw,
+            )
         except StackError:
             fit_before = None
     cost_before = float(res.cost_history[0])
     cost_after = float(res.cost_history[-1])
-    return StackFit(opt, c0, r0, c1, r1, before, after, sel_before, sel_after, fit_before,
-                    fit_after, res, levels, bias, cost_before, cost_after, polish_hist, times, counts)
+    return StackFit(
+        opt,
+        c0,
+        r0,
+        c1,
+        r1,
+        before,
+        after,
+        sel_before,
+        sel_after,
+        fit_before,
+        fit_after,
+        res,
+        levels,
+        bias,
+        cost_before,
+        cost_after,
+        polish_hist,
+        times,
+        counts,
+    )
 
 
 def law_dict(result, input_file, input_sha256):
@@ -325,12 +443,15 @@ def law_dict(result, input_file, input_sha256):
         counts=result.counts,
         after_annealing=fa.as_dict(),
         before_annealing=fb.as_dict() if fb is not None else None,
-        image_cost_before=result.cost_before, image_cost_after=result.cost_after,
+        image_cost_before=result.cost_before,
+        image_cost_after=result.cost_after,
         radius_bias_correction_um=result.radius_bias_um,
         polish_residual_sum_of_squares=result.polish_history,
-        grey_levels=dict(background=result.anneal_result.background_grey,
-                         droplet=result.anneal_result.background_grey + result.anneal_result.contrast_grey,
-                         noise=result.levels.noise),
+        grey_levels=dict(
+            background=result.anneal_result.background_grey,
+            droplet=result.anneal_result.background_grey + result.anneal_result.contrast_grey,
+            noise=result.levels.noise,
+        ),
         wall_time_s=result.wall_time_s,
     )
     if fb is not None:
@@ -338,16 +459,28 @@ def law_dict(result, input_file, input_sha256):
             exponent_change=fa.area_exponent - fb.area_exponent,
             prefactor_ratio=fa.area_prefactor / fb.area_prefactor,
             residual_rms_ratio=fa.residual_rms / fb.residual_rms if fb.residual_rms > 0 else None,
-            ci_width_ratio=(float(np.diff(fa.ci_area_exponent)[0] / np.diff(fb.ci_area_exponent)[0])
-                            if np.diff(fb.ci_area_exponent)[0] > 0 else None),
+            ci_width_ratio=(
+                float(np.diff(fa.ci_area_exponent)[0] / np.diff(fb.ci_area_exponent)[0])
+                if np.diff(fb.ci_area_exponent)[0] > 0
+                else None
+            ),
         )
-    opts = {k: (v if not isinstance(v, np.generic) else v.item()) for k, v in result.options.items()}
-    return law_from_fit(fa.area_prefactor, fa.area_exponent, fa.n_contacts, fa.ci_area_prefactor,
-                        fa.ci_area_exponent, fa.level,
-                        dict(input_file=input_file, input_sha256=input_sha256, options=opts),
-                        length_unit_m=1e-6, ci_force_prefactor=fa.ci_force_prefactor,
-                        ci_force_exponent=fa.ci_force_exponent,
-                        extra={"fit_report": json.loads(json.dumps(report, default=_jsonable))})
+    opts = {
+        k: (v if not isinstance(v, np.generic) else v.item()) for k, v in result.options.items()
+    }
+    return law_from_fit(
+        fa.area_prefactor,
+        fa.area_exponent,
+        fa.n_contacts,
+        fa.ci_area_prefactor,
+        fa.ci_area_exponent,
+        fa.level,
+        dict(input_file=input_file, input_sha256=input_sha256, options=opts),
+        length_unit_m=1e-6,
+        ci_force_prefactor=fa.ci_force_prefactor,
+        ci_force_exponent=fa.ci_force_exponent,
+        extra={"fit_report": json.loads(json.dumps(report, default=_jsonable))},
+    )
 
 
 def _jsonable(o):
@@ -372,11 +505,21 @@ def write_results(path, result, provenance):
         g["initial_radii_um"] = result.initial_radii_um
         g["annealed_centres_um"] = result.annealed_centres_um
         g["annealed_radii_um"] = result.annealed_radii_um
-        for tag, con, sel in (("before", result.contacts_before, result.selected_before),
-                              ("after", result.contacts_after, result.selected_after)):
+        for tag, con, sel in (
+            ("before", result.contacts_before, result.selected_before),
+            ("after", result.contacts_after, result.selected_after),
+        ):
             h = f.create_group(f"contacts_{tag}")
-            for k in ("pairs", "reduced_radius_um", "xi_um", "area_cal_um2", "area_mea_um2",
-                      "area_sigma_um2", "inside", "saturated"):
+            for k in (
+                "pairs",
+                "reduced_radius_um",
+                "xi_um",
+                "area_cal_um2",
+                "area_mea_um2",
+                "area_sigma_um2",
+                "inside",
+                "saturated",
+            ):
                 h[k] = getattr(con, k)
             if con.area_cal_sigma_um2 is not None:
                 h["area_cal_sigma_um2"] = con.area_cal_sigma_um2

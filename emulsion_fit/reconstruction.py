@@ -11,6 +11,7 @@ partial-volume ramp on a grid ``supersample`` times finer than the voxels along 
 Averaging ``supersample`` sub-voxels per axis and the ramp together act as a box of one voxel,
 which the analytic annealing model represents as an extra Gaussian variance d^2/12 per axis.
 """
+
 from __future__ import annotations
 
 import numba
@@ -31,7 +32,9 @@ def _union_signed_distance(sd, ramp, centres, radii, origin, h):
         dims = (nz, ny, nx)
         for a in range(3):
             lo[a] = max(0, int(np.floor((centres[i, a] - R - 2 * h[a] - origin[a]) / h[a])))
-            hi[a] = min(dims[a], int(np.ceil((centres[i, a] + R + 2 * h[a] - origin[a]) / h[a])) + 1)
+            hi[a] = min(
+                dims[a], int(np.ceil((centres[i, a] + R + 2 * h[a] - origin[a]) / h[a])) + 1
+            )
         for iz in range(lo[0], hi[0]):
             dz = origin[0] + (iz + 0.5) * h[0] - centres[i, 0]
             for iy in range(lo[1], hi[1]):
@@ -43,7 +46,9 @@ def _union_signed_distance(sd, ramp, centres, radii, origin, h):
                     if s < sd[iz, iy, ix]:
                         sd[iz, iy, ix] = s
                         if r > 1e-12:
-                            ramp[iz, iy, ix] = (abs(dz) * h[0] + abs(dy) * h[1] + abs(dx) * h[2]) / r
+                            ramp[iz, iy, ix] = (
+                                abs(dz) * h[0] + abs(dy) * h[1] + abs(dx) * h[2]
+                            ) / r
                         else:
                             ramp[iz, iy, ix] = h[0]
 
@@ -97,7 +102,10 @@ def _fine_grid(shape, voxel_size_um, psf_sigma_um, supersample):
     ss = int(supersample)
     h = np.asarray(voxel_size_um, float) / ss
     # pad by 4 PSF sigmas (whole voxels) so that the blur sees the object beyond the window
-    pad_vox = np.ceil(4 * np.asarray(psf_sigma_um, float) / np.asarray(voxel_size_um, float)).astype(int) + 1
+    pad_vox = (
+        np.ceil(4 * np.asarray(psf_sigma_um, float) / np.asarray(voxel_size_um, float)).astype(int)
+        + 1
+    )
     fine_shape = tuple(int((n + 2 * p) * ss) for n, p in zip(shape, pad_vox))
     origin = -pad_vox * np.asarray(voxel_size_um, float)
     return h, pad_vox, fine_shape, origin
@@ -133,8 +141,16 @@ def sphere_occupancy(centres_um, radii_um, shape, voxel_size_um, supersample=1, 
     return np.clip(0.5 - sd / ramp, 0.0, 1.0).astype(np.float32)
 
 
-def facet_weight(points_um, normals, facet_radii_um, thickness_um, shape, voxel_size_um,
-                 supersample=1, origin_um=None):
+def facet_weight(
+    points_um,
+    normals,
+    facet_radii_um,
+    thickness_um,
+    shape,
+    voxel_size_um,
+    supersample=1,
+    origin_um=None,
+):
     """Partial-volume weight in [0, 1] of thin discs (the bright contact facets)."""
     h = np.asarray(voxel_size_um, float) / int(supersample)
     origin = np.zeros(3) if origin_um is None else np.asarray(origin_um, float)
@@ -143,7 +159,7 @@ def facet_weight(points_um, normals, facet_radii_um, thickness_um, shape, voxel_
     if p.shape[0]:
         n = np.ascontiguousarray(normals, float).reshape(-1, 3)
         r = np.ascontiguousarray(facet_radii_um, float).reshape(-1).copy()
-        target = np.pi * r ** 2 * thickness_um
+        target = np.pi * r**2 * thickness_um
         # the partial-volume ramp at the rim of a small disc overestimates its volume by ~1 %:
         # rescale each radius once so that the rendered volume is pi r^2 t
         sums = np.zeros(len(r))
@@ -161,9 +177,18 @@ def facet_weight(points_um, normals, facet_radii_um, thickness_um, shape, voxel_
     return fw
 
 
-def render_image_model(shape, voxel_size_um, psf_sigma_um, centres_um, radii_um,
-                       background_grey, droplet_grey, facet_grey=None, facets=None,
-                       supersample=2):
+def render_image_model(
+    shape,
+    voxel_size_um,
+    psf_sigma_um,
+    centres_um,
+    radii_um,
+    background_grey,
+    droplet_grey,
+    facet_grey=None,
+    facets=None,
+    supersample=2,
+):
     """Noise-free image model (float32 grey levels) of spheres and facets.
 
     Parameters
@@ -191,8 +216,16 @@ def render_image_model(shape, voxel_size_um, psf_sigma_um, centres_um, radii_um,
     obj = (background_grey + (droplet_grey - background_grey) * occ).astype(np.float32)
     del occ
     if facets is not None and len(facets["radii_um"]):
-        fw = facet_weight(facets["points_um"], facets["normals"], facets["radii_um"],
-                          facets["thickness_um"], fine_shape, voxel_size_um, supersample, origin)
+        fw = facet_weight(
+            facets["points_um"],
+            facets["normals"],
+            facets["radii_um"],
+            facets["thickness_um"],
+            fine_shape,
+            voxel_size_um,
+            supersample,
+            origin,
+        )
         obj += (facet_grey - droplet_grey) * fw
         del fw
     sigma_fine = np.asarray(psf_sigma_um, float) / h
@@ -202,10 +235,13 @@ def render_image_model(shape, voxel_size_um, psf_sigma_um, centres_um, radii_um,
         nz, ny, nx = (s // ss for s in fine_shape)
         obj = obj.reshape(nz, ss, ny, ss, nx, ss).mean(axis=(1, 3, 5))
     pz, py, px = pad_vox
-    return np.ascontiguousarray(obj[pz:pz + shape[0], py:py + shape[1], px:px + shape[2]],
-                                dtype=np.float32)
+    return np.ascontiguousarray(
+        obj[pz : pz + shape[0], py : py + shape[1], px : px + shape[2]], dtype=np.float32
+    )
 
 
 def effective_sigma_um(psf_sigma_um, voxel_size_um):
     """PSF plus voxel averaging as one Gaussian: sigma_eff^2 = sigma_psf^2 + d^2 / 12 per axis."""
-    return np.sqrt(np.asarray(psf_sigma_um, float) ** 2 + np.asarray(voxel_size_um, float) ** 2 / 12)
+    return np.sqrt(
+        np.asarray(psf_sigma_um, float) ** 2 + np.asarray(voxel_size_um, float) ** 2 / 12
+    )

@@ -1,4 +1,5 @@
 """Scores of a fit against the ground truth of a synthetic stack (reads ``truth/``)."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -62,21 +63,27 @@ def score(results, truth, extent_um):
         m = match_droplets(c, r, tc, tr)
         det_inside = np.all((c >= 0) & (c < extent_um), axis=1)
         matched = m >= 0
-        whole = matched & np.all((tc[np.maximum(m, 0)] > tr[np.maximum(m, 0), None]) &
-                                 (tc[np.maximum(m, 0)] < extent_um - tr[np.maximum(m, 0), None]), axis=1)
+        whole = matched & np.all(
+            (tc[np.maximum(m, 0)] > tr[np.maximum(m, 0), None])
+            & (tc[np.maximum(m, 0)] < extent_um - tr[np.maximum(m, 0), None]),
+            axis=1,
+        )
         err_c = np.linalg.norm(c[matched] - tc[m[matched]], axis=1)
         err_r = r[matched] - tr[m[matched]]
         errw_c = np.linalg.norm(c[whole] - tc[m[whole]], axis=1)
         errw_r = r[whole] - tr[m[whole]]
         out[stage] = dict(
-            recall=float(len(set(m[matched & det_inside]) & set(np.nonzero(inside)[0])) / max(inside.sum(), 1)),
+            recall=float(
+                len(set(m[matched & det_inside]) & set(np.nonzero(inside)[0]))
+                / max(inside.sum(), 1)
+            ),
             precision=float(np.mean(matched[det_inside])) if det_inside.any() else float("nan"),
-            centre_rms_um=float(np.sqrt(np.mean(err_c ** 2))) if matched.any() else float("nan"),
+            centre_rms_um=float(np.sqrt(np.mean(err_c**2))) if matched.any() else float("nan"),
             radius_bias_um=float(np.mean(err_r)) if matched.any() else float("nan"),
-            radius_rms_um=float(np.sqrt(np.mean(err_r ** 2))) if matched.any() else float("nan"),
+            radius_rms_um=float(np.sqrt(np.mean(err_r**2))) if matched.any() else float("nan"),
             whole_droplets=int(whole.sum()),
-            whole_centre_rms_um=float(np.sqrt(np.mean(errw_c ** 2))) if whole.any() else float("nan"),
-            whole_radius_rms_um=float(np.sqrt(np.mean(errw_r ** 2))) if whole.any() else float("nan"),
+            whole_centre_rms_um=float(np.sqrt(np.mean(errw_c**2))) if whole.any() else float("nan"),
+            whole_radius_rms_um=float(np.sqrt(np.mean(errw_r**2))) if whole.any() else float("nan"),
         )
         out[stage]["_match"] = m
     plant = truth["attrs"]
@@ -88,27 +95,35 @@ def score(results, truth, extent_um):
         A_m = results[f"contacts_{tag}/area_mea_um2"]
         A_c = results[f"contacts_{tag}/area_cal_um2"]
         xi = results[f"contacts_{tag}/xi_um"]
-        s = dict(selected=int(sel.sum()), selected_true_contacts=int(good.sum()),
-                 selected_false_contacts=int((sel & (cm < 0)).sum()))
+        s = dict(
+            selected=int(sel.sum()),
+            selected_true_contacts=int(good.sum()),
+            selected_false_contacts=int((sel & (cm < 0)).sum()),
+        )
         if good.any():
             At = truth["area_true_um2"][cm[good]]
             Act = truth["area_cal_um2"][cm[good]]
             pos = A_m[good] > 0
             lm = np.log(A_m[good][pos] / At[pos])
-            s.update(area_mea_bias_um2=float(np.mean(A_m[good] - At)),
-                     area_mea_rms_um2=float(np.sqrt(np.mean((A_m[good] - At) ** 2))),
-                     area_mea_log_bias=float(np.mean(lm)) if pos.any() else float("nan"),
-                     area_mea_log_rms=float(np.sqrt(np.mean(lm ** 2))) if pos.any() else float("nan"),
-                     area_cal_log_bias=float(np.mean(np.log(A_c[good] / Act))),
-                     area_cal_log_rms=float(np.sqrt(np.mean(np.log(A_c[good] / Act) ** 2))),
-                     xi_bias_um=float(np.mean(xi[good] - truth["xi_um"][cm[good]])),
-                     xi_rms_um=float(np.sqrt(np.mean((xi[good] - truth["xi_um"][cm[good]]) ** 2))))
+            s.update(
+                area_mea_bias_um2=float(np.mean(A_m[good] - At)),
+                area_mea_rms_um2=float(np.sqrt(np.mean((A_m[good] - At) ** 2))),
+                area_mea_log_bias=float(np.mean(lm)) if pos.any() else float("nan"),
+                area_mea_log_rms=float(np.sqrt(np.mean(lm**2))) if pos.any() else float("nan"),
+                area_cal_log_bias=float(np.mean(np.log(A_c[good] / Act))),
+                area_cal_log_rms=float(np.sqrt(np.mean(np.log(A_c[good] / Act) ** 2))),
+                xi_bias_um=float(np.mean(xi[good] - truth["xi_um"][cm[good]])),
+                xi_rms_um=float(np.sqrt(np.mean((xi[good] - truth["xi_um"][cm[good]]) ** 2))),
+            )
             if good.sum() >= 5:
                 ref = fit_power_law(At, Act, n_bootstrap=200)
                 s["fit_on_true_areas_of_selected"] = dict(a=ref.area_prefactor, b=ref.area_exponent)
         out[f"contacts_{tag}"] = s
     for stage in ("initial", "annealed"):
         out[stage].pop("_match")
-    out["plant"] = dict(a=float(plant["area_prefactor"]), b=float(plant["area_exponent"]),
-                        scatter=float(plant["area_scatter"]))
+    out["plant"] = dict(
+        a=float(plant["area_prefactor"]),
+        b=float(plant["area_exponent"]),
+        scatter=float(plant["area_scatter"]),
+    )
     return out

@@ -10,6 +10,7 @@ Ground truth of synthetic stacks lives in the group ``truth/``; the analysis nev
 Multipage TIFF (``.tif``/``.tiff``): pages are z slices; the voxel size must be given
 by the caller (CLI ``--voxel-size DZ DY DX``).
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -76,31 +77,43 @@ def validate_voxel_size(voxel_size_um, where):
     try:
         v = np.asarray(voxel_size_um, dtype=float).reshape(-1)
     except (TypeError, ValueError):
-        raise StackError(f"{where}: voxel_size_um={voxel_size_um!r} is not numeric; "
-                         "expected three numbers [dz, dy, dx] in micrometres") from None
+        raise StackError(
+            f"{where}: voxel_size_um={voxel_size_um!r} is not numeric; "
+            "expected three numbers [dz, dy, dx] in micrometres"
+        ) from None
     lo, hi = VOXEL_SIZE_RANGE_UM
     if v.size != 3 or not np.all(np.isfinite(v)) or np.any(v < lo) or np.any(v > hi):
-        raise StackError(f"{where}: voxel_size_um={v.tolist()} must be three finite numbers "
-                         f"[dz, dy, dx] each in [{lo}, {hi}] micrometres")
+        raise StackError(
+            f"{where}: voxel_size_um={v.tolist()} must be three finite numbers "
+            f"[dz, dy, dx] each in [{lo}, {hi}] micrometres"
+        )
     return v
 
 
 def validate_psf_sigma(psf_sigma_um, where):
     v = np.asarray(psf_sigma_um, dtype=float).reshape(-1)
     if v.size != 3 or not np.all(np.isfinite(v)) or np.any(v <= 0) or np.any(v > 10):
-        raise StackError(f"{where}: psf_sigma_um={v.tolist()} must be three numbers "
-                         "[sz, sy, sx] in (0, 10] micrometres")
+        raise StackError(
+            f"{where}: psf_sigma_um={v.tolist()} must be three numbers "
+            "[sz, sy, sx] in (0, 10] micrometres"
+        )
     return v
 
 
 def validate_image(image, where):
     if not isinstance(image, np.ndarray) or image.ndim != 3:
-        raise StackError(f"{where}: image must be a 3-D array (z, y, x); got "
-                         f"shape {getattr(image, 'shape', None)}")
+        raise StackError(
+            f"{where}: image must be a 3-D array (z, y, x); got "
+            f"shape {getattr(image, 'shape', None)}"
+        )
     if image.dtype != np.uint8:
-        raise StackError(f"{where}: image dtype is {image.dtype}; expected uint8 (8-bit grey levels)")
+        raise StackError(
+            f"{where}: image dtype is {image.dtype}; expected uint8 (8-bit grey levels)"
+        )
     if min(image.shape) < 4:
-        raise StackError(f"{where}: image shape {image.shape} is too small; need >= 4 voxels per axis")
+        raise StackError(
+            f"{where}: image shape {image.shape} is too small; need >= 4 voxels per axis"
+        )
 
 
 def read_stack(path, voxel_size_um=None, psf_sigma_um=None):
@@ -133,8 +146,10 @@ def read_stack(path, voxel_size_um=None, psf_sigma_um=None):
                 image = f["image"][...]
                 if voxel_size_um is None:
                     if "voxel_size_um" not in f["image"].attrs and "voxel_size_um" not in f.attrs:
-                        raise StackError(f"{path}: attribute image.voxel_size_um is missing; "
-                                         "expected [dz, dy, dx] in micrometres")
+                        raise StackError(
+                            f"{path}: attribute image.voxel_size_um is missing; "
+                            "expected [dz, dy, dx] in micrometres"
+                        )
                     src = f["image"].attrs if "voxel_size_um" in f["image"].attrs else f.attrs
                     voxel_size_um = src["voxel_size_um"]
                 if psf_sigma_um is None:
@@ -176,8 +191,9 @@ def write_stack(path, stack, truth=None, attrs=None):
     import h5py
 
     with h5py.File(path, "w") as f:
-        d = f.create_dataset("image", data=stack.image, compression="gzip", compression_opts=6,
-                             chunks=True)
+        d = f.create_dataset(
+            "image", data=stack.image, compression="gzip", compression_opts=6, chunks=True
+        )
         d.attrs["voxel_size_um"] = np.asarray(stack.voxel_size_um, float)
         d.attrs["psf_sigma_um"] = np.asarray(stack.psf_sigma_um, float)
         d.attrs["axes"] = "zyx"
@@ -188,7 +204,9 @@ def write_stack(path, stack, truth=None, attrs=None):
             for k, v in truth.items():
                 if k == "attrs":
                     for ak, av in v.items():
-                        g.attrs[ak] = av if isinstance(av, (int, float, str, np.number)) else json.dumps(av)
+                        g.attrs[ak] = (
+                            av if isinstance(av, (int, float, str, np.number)) else json.dumps(av)
+                        )
                 else:
                     g.create_dataset(k, data=np.asarray(v), compression="gzip")
 

@@ -24,6 +24,7 @@ PSF with per-axis sigma, voxel averaging (2x supersampling), Poisson photon nois
 ``photons_per_grey`` photons per grey level plus Gaussian read noise, rounding and clipping to
 8 bits (values above 255 saturate).
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -73,21 +74,24 @@ def contact_geometry(c1, c2, r1, r2):
     d_vec = c2 - c1
     d = np.linalg.norm(d_vec, axis=1)
     n = d_vec / np.maximum(d, 1e-12)[:, None]
-    h1 = (d ** 2 + r1 ** 2 - r2 ** 2) / (2 * np.maximum(d, 1e-12))
-    rc2 = r1 ** 2 - h1 ** 2
+    h1 = (d**2 + r1**2 - r2**2) / (2 * np.maximum(d, 1e-12))
+    rc2 = r1**2 - h1**2
     return c1 + h1[:, None] * n, n, np.sqrt(np.clip(rc2, 0, None))
 
 
 def lens_cap_volume(r, h):
     """Volume of the cap of a sphere of radius r beyond a plane at distance h from its centre."""
     t = np.clip(r - h, 0, 2 * r)
-    return np.pi * t ** 2 * (3 * r - t) / 3
+    return np.pi * t**2 * (3 * r - t) / 3
 
 
 def plant_areas(reduced_radius_um, xi_um, area_prefactor, area_exponent, area_scatter, rng):
     """A_true = (pi R xi / (a eps))^(1/b) with ln eps ~ N(0, scatter). Returns (A_true, eps)."""
-    eps = np.exp(rng.normal(0.0, area_scatter, size=np.shape(xi_um))) if area_scatter > 0 \
+    eps = (
+        np.exp(rng.normal(0.0, area_scatter, size=np.shape(xi_um)))
+        if area_scatter > 0
         else np.ones(np.shape(xi_um))
+    )
     a_cal = np.pi * reduced_radius_um * xi_um
     return (a_cal / (area_prefactor * eps)) ** (1.0 / area_exponent), eps
 
@@ -132,8 +136,13 @@ def synthesize(centres_um=None, radii_um=None, shape=None, **options):
     info = {}
     if centres_um is None:
         L = float(opt["box_length_um"])
-        pc, pr, info = make_packing(L, opt["volume_fraction"], opt["mean_radius_um"],
-                                    opt["polydispersity"], seed=opt["seed"])
+        pc, pr, info = make_packing(
+            L,
+            opt["volume_fraction"],
+            opt["mean_radius_um"],
+            opt["polydispersity"],
+            seed=opt["seed"],
+        )
         shape = tuple(int(round(L / d)) for d in voxel)
         margin = 4 * psf.max() + 2 * voxel.max()
         centres, radii, source, _ = window_copies(pc, pr, L, margin)
@@ -144,9 +153,14 @@ def synthesize(centres_um=None, radii_um=None, shape=None, **options):
         eps_lookup = {}
         if src_pairs.size:
             src_pairs = np.sort(src_pairs, axis=1)
-            draws = rng.normal(0.0, opt["area_scatter"], len(src_pairs)) if opt["area_scatter"] > 0 \
+            draws = (
+                rng.normal(0.0, opt["area_scatter"], len(src_pairs))
+                if opt["area_scatter"] > 0
                 else np.zeros(len(src_pairs))
-            eps_lookup = {(int(i) * n_src + int(j)): float(e) for (i, j), e in zip(src_pairs, draws)}
+            )
+            eps_lookup = {
+                (int(i) * n_src + int(j)): float(e) for (i, j), e in zip(src_pairs, draws)
+            }
     else:
         centres = np.asarray(centres_um, float).reshape(-1, 3)
         radii = np.asarray(radii_um, float).reshape(-1)
@@ -159,38 +173,59 @@ def synthesize(centres_um=None, radii_um=None, shape=None, **options):
 
     pairs, reduced, xi = overlapping_pairs(centres, radii)
     if eps_lookup is not None:
-        keys = [int(min(source[i], source[j])) * n_src + int(max(source[i], source[j]))
-                for i, j in pairs]
+        keys = [
+            int(min(source[i], source[j])) * n_src + int(max(source[i], source[j]))
+            for i, j in pairs
+        ]
         eps = np.exp(np.array([eps_lookup.get(k, 0.0) for k in keys]))
     else:
-        eps = np.exp(rng.normal(0.0, opt["area_scatter"], len(pairs))) if opt["area_scatter"] > 0 \
+        eps = (
+            np.exp(rng.normal(0.0, opt["area_scatter"], len(pairs)))
+            if opt["area_scatter"] > 0
             else np.ones(len(pairs))
+        )
     area_cal = np.pi * reduced * xi
     area_true = (area_cal / (opt["area_prefactor"] * eps)) ** (1.0 / b)
-    points, normals, rc = contact_geometry(centres[pairs[:, 0]], centres[pairs[:, 1]],
-                                           radii[pairs[:, 0]], radii[pairs[:, 1]]) \
-        if len(pairs) else (np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0))
-    area_geo = np.pi * rc ** 2
+    points, normals, rc = (
+        contact_geometry(
+            centres[pairs[:, 0]], centres[pairs[:, 1]], radii[pairs[:, 0]], radii[pairs[:, 1]]
+        )
+        if len(pairs)
+        else (np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0))
+    )
+    area_geo = np.pi * rc**2
     clipped = area_true > 0.95 * area_geo
     area_true = np.where(clipped, 0.95 * area_geo, area_true)
     facet_r = np.sqrt(area_true / np.pi)
 
     # droplet volume after truncation by the radical planes (lens caps removed)
-    vol = 4 / 3 * np.pi * radii ** 3
+    vol = 4 / 3 * np.pi * radii**3
     if len(pairs):
         d = np.linalg.norm(centres[pairs[:, 1]] - centres[pairs[:, 0]], axis=1)
-        h1 = (d ** 2 + radii[pairs[:, 0]] ** 2 - radii[pairs[:, 1]] ** 2) / (2 * d)
+        h1 = (d**2 + radii[pairs[:, 0]] ** 2 - radii[pairs[:, 1]] ** 2) / (2 * d)
         cap1 = lens_cap_volume(radii[pairs[:, 0]], h1)
         cap2 = lens_cap_volume(radii[pairs[:, 1]], d - h1)
         np.subtract.at(vol, pairs[:, 0], cap1)
         np.subtract.at(vol, pairs[:, 1], cap2)
-    volume_ratio = vol / (4 / 3 * np.pi * radii ** 3)
+    volume_ratio = vol / (4 / 3 * np.pi * radii**3)
 
-    clean = render_image_model(shape, voxel, psf, centres, radii, opt["background_grey"],
-                               opt["droplet_grey"], opt["facet_grey"],
-                               dict(points_um=points, normals=normals, radii_um=facet_r,
-                                    thickness_um=opt["facet_thickness_um"]),
-                               supersample=opt["supersample"])
+    clean = render_image_model(
+        shape,
+        voxel,
+        psf,
+        centres,
+        radii,
+        opt["background_grey"],
+        opt["droplet_grey"],
+        opt["facet_grey"],
+        dict(
+            points_um=points,
+            normals=normals,
+            radii_um=facet_r,
+            thickness_um=opt["facet_thickness_um"],
+        ),
+        supersample=opt["supersample"],
+    )
     ppg = float(opt["photons_per_grey"])
     if ppg > 0:
         noisy = rng.poisson(np.clip(clean, 0, None) * ppg).astype(np.float32) / ppg
@@ -203,17 +238,33 @@ def synthesize(centres_um=None, radii_um=None, shape=None, **options):
     stack = Stack(image, voxel, psf)
     json_opt = {k: (list(v) if isinstance(v, (tuple, np.ndarray)) else v) for k, v in opt.items()}
     truth = dict(
-        centres_um=centres, radii_um=radii, source_index=source,
-        contacts=pairs.astype(np.int64), reduced_radius_um=reduced, xi_um=xi,
-        area_cal_um2=area_cal, area_true_um2=area_true, scatter_factor=eps,
-        facet_radius_um=facet_r, intersection_area_um2=area_geo, volume_ratio=volume_ratio,
-        attrs=dict(area_prefactor=float(opt["area_prefactor"]), area_exponent=b,
-                   area_scatter=float(opt["area_scatter"]), n_facets_clipped=int(clipped.sum()),
-                   facet_thickness_um=float(opt["facet_thickness_um"]),
-                   facet_grey=float(opt["facet_grey"]), droplet_grey=float(opt["droplet_grey"]),
-                   background_grey=float(opt["background_grey"]), packing=info,
-                   n_droplets=int(len(radii)), n_contacts=int(len(pairs))),
+        centres_um=centres,
+        radii_um=radii,
+        source_index=source,
+        contacts=pairs.astype(np.int64),
+        reduced_radius_um=reduced,
+        xi_um=xi,
+        area_cal_um2=area_cal,
+        area_true_um2=area_true,
+        scatter_factor=eps,
+        facet_radius_um=facet_r,
+        intersection_area_um2=area_geo,
+        volume_ratio=volume_ratio,
+        attrs=dict(
+            area_prefactor=float(opt["area_prefactor"]),
+            area_exponent=b,
+            area_scatter=float(opt["area_scatter"]),
+            n_facets_clipped=int(clipped.sum()),
+            facet_thickness_um=float(opt["facet_thickness_um"]),
+            facet_grey=float(opt["facet_grey"]),
+            droplet_grey=float(opt["droplet_grey"]),
+            background_grey=float(opt["background_grey"]),
+            packing=info,
+            n_droplets=int(len(radii)),
+            n_contacts=int(len(pairs)),
+        ),
     )
-    attrs = dict(generator="emulsion_fit.synth", version=__version__, seed=int(opt["seed"]),
-                 options=json_opt)
+    attrs = dict(
+        generator="emulsion_fit.synth", version=__version__, seed=int(opt["seed"]), options=json_opt
+    )
     return stack, truth, attrs

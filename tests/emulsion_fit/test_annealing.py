@@ -1,4 +1,5 @@
 """Monte Carlo annealing and the exact-model polish on a small stack with known droplets."""
+
 import numpy as np
 
 from emulsion_fit.annealing import anneal, image_cost, polish_exact, radius_bias_um
@@ -20,8 +21,8 @@ def test_annealing_decreases_cost_and_recovers_perturbed_droplets(small_pair_sta
     dc = np.linalg.norm(res.centres_um - truth["centres_um"], axis=1)
     dr = res.radii_um - truth["radii_um"]
     # from 0.26 um (centres) and 0.10 um (radii) rms at the start
-    assert np.sqrt(np.mean(dc ** 2)) < 0.05
-    assert np.sqrt(np.mean(dr ** 2)) < 0.03
+    assert np.sqrt(np.mean(dc**2)) < 0.05
+    assert np.sqrt(np.mean(dr**2)) < 0.03
     assert res.cost_history.shape == (41,)
     assert np.all((res.acceptance >= 0) & (res.acceptance <= 1))
 

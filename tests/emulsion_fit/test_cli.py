@@ -1,4 +1,5 @@
 """Command line: end to end on a committed fixture, and one-line errors for bad input."""
+
 import json
 import os
 import subprocess
@@ -17,8 +18,12 @@ SMALL = os.path.join(FIXTURES, "small_b078_seed3.h5")
 
 
 def run(*args):
-    return subprocess.run([sys.executable, "-m", "emulsion_fit.cli", *args], capture_output=True,
-                          text=True, timeout=300)
+    return subprocess.run(
+        [sys.executable, "-m", "emulsion_fit.cli", *args],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
 
 
 @pytest.fixture(scope="module")
@@ -66,20 +71,30 @@ def test_plot_writes_two_figures(small_fit, tmp_path):
     assert (tmp_path / "f_fig1.png").exists() and (tmp_path / "f_fig2.png").exists()
 
 
-@pytest.mark.parametrize("args,fragment", [
-    (["fit", "/no/such.h5", "-o", "x.json"], "no such file"),
-    (["fit", SMALL, "-o", "x.json", "--voxel-size", "0.2", "0.2", "0.4", "--sweeps", "0"],
-     "voxel_size_um"),
-    (["fit", SMALL, "-o", "x.json", "--voxel-size", "400", "200", "200"], "voxel_size_um"),
-    (["synth", "x.h5", "--volume-fraction", "2"], "volume_fraction"),
-    (["fit", SMALL], "--output"),
-    (["synth", "x.h5", "--box-length-um", "-3"], "box-length-um"),
-])
+@pytest.mark.parametrize(
+    "args,fragment",
+    [
+        (["fit", "/no/such.h5", "-o", "x.json"], "no such file"),
+        (
+            ["fit", SMALL, "-o", "x.json", "--voxel-size", "0.2", "0.2", "0.4", "--sweeps", "0"],
+            "voxel_size_um",
+        ),
+        (["fit", SMALL, "-o", "x.json", "--voxel-size", "400", "200", "200"], "voxel_size_um"),
+        (["synth", "x.h5", "--volume-fraction", "2"], "volume_fraction"),
+        (["fit", SMALL], "--output"),
+        (["synth", "x.h5", "--box-length-um", "-3"], "box-length-um"),
+    ],
+)
 def test_bad_input_gives_one_line_error_and_nonzero_exit(args, fragment, tmp_path):
-    p = subprocess.run([sys.executable, "-m", "emulsion_fit.cli", *args], capture_output=True,
-                       text=True, cwd=tmp_path, timeout=120)
+    p = subprocess.run(
+        [sys.executable, "-m", "emulsion_fit.cli", *args],
+        capture_output=True,
+        text=True,
+        cwd=tmp_path,
+        timeout=120,
+    )
     assert p.returncode == 2
-    lines = [l for l in p.stderr.strip().splitlines() if l.strip()]
+    lines = [line for line in p.stderr.strip().splitlines() if line.strip()]
     assert len(lines) == 1 and fragment in lines[0] and lines[0].startswith("emulsion-fit: error")
 
 
@@ -113,7 +128,8 @@ def test_other_fixture_plant_is_recovered_loosely(name, a, b):
     from emulsion_fit.pipeline import fit_stack
     from emulsion_fit.stack_io import read_stack
 
-    r = fit_stack(read_stack(os.path.join(FIXTURES, name)), progress=False, n_sweeps=20,
-                  n_bootstrap=100)
+    r = fit_stack(
+        read_stack(os.path.join(FIXTURES, name)), progress=False, n_sweeps=20, n_bootstrap=100
+    )
     assert abs(r.fit_after.area_exponent - b) < 0.15
     assert abs(r.fit_after.area_prefactor / a - 1) < 0.25

@@ -1,4 +1,5 @@
 """Detection on anisotropic voxels and its refusals (constant image, wrong voxel size)."""
+
 import numpy as np
 import pytest
 

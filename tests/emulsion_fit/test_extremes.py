@@ -1,4 +1,5 @@
 """Extreme stacks: each gets a clear error or a documented behaviour, never a silent law."""
+
 import numpy as np
 import pytest
 
@@ -31,8 +32,12 @@ def test_constant_image_is_refused():
 
 
 def test_mostly_saturated_image_is_refused():
-    stack, _, _ = synthesize(np.array([[5.0, 5.0, 5.0], [5.0, 5.0, 11.4]]), np.array([3.4, 3.4]),
-                             shape=(25, 50, 85), droplet_grey=300.0)
+    stack, _, _ = synthesize(
+        np.array([[5.0, 5.0, 5.0], [5.0, 5.0, 11.4]]),
+        np.array([3.4, 3.4]),
+        shape=(25, 50, 85),
+        droplet_grey=300.0,
+    )
     with pytest.raises(StackError, match="saturated"):
         fit_stack(stack, progress=False, **FAST)
 
@@ -44,12 +49,19 @@ def test_saturated_facets_are_flagged_and_left_out(small_pair_stack):
     from emulsion_fit.pipeline import DEFAULT_OPTIONS, _measure, _select
 
     stack0, truth = small_pair_stack
-    stack, truth, _ = synthesize(truth["centres_um"], truth["radii_um"], shape=stack0.shape,
-                                 facet_grey=900.0, area_scatter=0.0, seed=2)
+    stack, truth, _ = synthesize(
+        truth["centres_um"],
+        truth["radii_um"],
+        shape=stack0.shape,
+        facet_grey=900.0,
+        area_scatter=0.0,
+        seed=2,
+    )
     assert (stack.image == 255).any()
     lv = estimate_grey_levels(stack)
-    con, _ = _measure(stack, truth["centres_um"], truth["radii_um"], weight_map(stack, lv),
-                      lv.noise, 900.0, 0.4)
+    con, _ = _measure(
+        stack, truth["centres_um"], truth["radii_um"], weight_map(stack, lv), lv.noise, 900.0, 0.4
+    )
     assert con.saturated.any()
     sel = _select(con, dict(DEFAULT_OPTIONS, min_xi_um=0.0))
     assert not np.any(sel & con.saturated)
@@ -64,7 +76,14 @@ def test_droplets_cut_by_border_are_detected_and_their_edge_contacts_dropped():
     assert d.cut_by_border.sum() >= 2
     from emulsion_fit.contacts import measure_contacts
 
-    con = measure_contacts(stack, truth["centres_um"], truth["radii_um"],
-                           np.zeros(stack.shape, np.float32), 1.0, 48.0, pairs=truth["contacts"])
+    con = measure_contacts(
+        stack,
+        truth["centres_um"],
+        truth["radii_um"],
+        np.zeros(stack.shape, np.float32),
+        1.0,
+        48.0,
+        pairs=truth["contacts"],
+    )
     k = {tuple(p): i for i, p in enumerate(truth["contacts"])}
     assert not con.inside[k[(0, 1)]]  # its facet is centred on the x = 0 face

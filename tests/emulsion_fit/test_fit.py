@@ -1,4 +1,5 @@
 """Errors-in-variables fit of ln A_cal against ln A_mea."""
+
 import numpy as np
 import pytest
 
@@ -11,7 +12,7 @@ from emulsion_fit.fit import fit_power_law
 def test_exact_power_law_is_recovered(method, a, b):
     # reference: the power law itself, A_cal = a A_mea^b without noise
     A = np.geomspace(0.1, 10, 60)
-    f = fit_power_law(A, a * A ** b, method=method, n_bootstrap=50)
+    f = fit_power_law(A, a * A**b, method=method, n_bootstrap=50)
     assert f.area_exponent == pytest.approx(b, abs=1e-10)
     assert f.area_prefactor == pytest.approx(a, rel=1e-10)
     assert f.ci_area_exponent[0] <= b + 1e-9 and f.ci_area_exponent[1] >= b - 1e-9
@@ -23,10 +24,12 @@ def test_moment_estimator_corrects_attenuation_that_biases_ols():
     b_m, b_o = [], []
     for _ in range(20):
         A = np.exp(rng.uniform(-1.5, 1.5, 400))
-        y = 2.67 * A ** 0.78 * np.exp(rng.normal(0, 0.1, A.size))
+        y = 2.67 * A**0.78 * np.exp(rng.normal(0, 0.1, A.size))
         sx = 0.3
         A_obs = A * np.exp(rng.normal(0, sx, A.size))
-        b_m.append(fit_power_law(A_obs, y, sx * A_obs, method="moment", n_bootstrap=10).area_exponent)
+        b_m.append(
+            fit_power_law(A_obs, y, sx * A_obs, method="moment", n_bootstrap=10).area_exponent
+        )
         b_o.append(fit_power_law(A_obs, y, method="ols", n_bootstrap=10).area_exponent)
     assert np.mean(b_m) == pytest.approx(0.78, abs=0.01)
     att = 0.75 / (0.75 + 0.09)  # var of U(-1.5, 1.5) = 0.75
@@ -53,7 +56,9 @@ def test_effective_variance_is_unbiased_for_the_plant_noise_model_where_loglog_i
         b_ev.append(f.area_exponent)
         a_ev.append(f.area_prefactor)
         pos = A_mea > 0
-        b_ols.append(fit_power_law(A_mea[pos], A_cal[pos], method="ols", n_bootstrap=2).area_exponent)
+        b_ols.append(
+            fit_power_law(A_mea[pos], A_cal[pos], method="ols", n_bootstrap=2).area_exponent
+        )
     assert np.mean(b_ev) == pytest.approx(0.78, abs=0.01)
     # the plant's a is the median law's (median(eps) = 1); standard error of the mean ~0.3 %
     assert np.mean(a_ev) == pytest.approx(2.67, rel=0.01)

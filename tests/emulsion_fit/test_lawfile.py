@@ -1,4 +1,5 @@
 """The law file (docs/law_file.md): round trip, derived fields, validation, Eq. 8."""
+
 import json
 import math
 import os
@@ -6,16 +7,29 @@ import os
 import pytest
 
 from emulsion_fit import StackError
-from emulsion_fit.lawfile import (derived_force_parameters, force_N, law_from_fit, read_law,
-                                  validate_law, write_law)
+from emulsion_fit.lawfile import (
+    derived_force_parameters,
+    force_N,
+    law_from_fit,
+    read_law,
+    validate_law,
+    write_law,
+)
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 PAPER = os.path.join(ROOT, "fixtures", "laws", "zhang_makse_2005_eq8.json")
 
 
 def _law(a=2.67, b=0.78):
-    return law_from_fit(a, b, 123, (a * 0.9, a * 1.1), (b - 0.02, b + 0.02), 0.95,
-                        dict(input_file="x.h5", input_sha256="0" * 64, options={"n_sweeps": 3}))
+    return law_from_fit(
+        a,
+        b,
+        123,
+        (a * 0.9, a * 1.1),
+        (b - 0.02, b + 0.02),
+        0.95,
+        dict(input_file="x.h5", input_sha256="0" * 64, options={"n_sweeps": 3}),
+    )
 
 
 def test_round_trip_keeps_every_field(tmp_path):
@@ -56,12 +70,15 @@ def test_force_evaluation_matches_princen_combination():
     assert force_N(law, sigma, R, -1e-7) == 0.0
 
 
-@pytest.mark.parametrize("field,value,match", [
-    ("force_prefactor", 1.5, "disagrees"),
-    ("area_exponent", -0.5, "area_exponent"),
-    ("format", "other", "format"),
-    ("n_contacts", -3, "n_contacts"),
-])
+@pytest.mark.parametrize(
+    "field,value,match",
+    [
+        ("force_prefactor", 1.5, "disagrees"),
+        ("area_exponent", -0.5, "area_exponent"),
+        ("format", "other", "format"),
+        ("n_contacts", -3, "n_contacts"),
+    ],
+)
 def test_validation_names_the_field(field, value, match):
     law = _law()
     law[field] = value
@@ -87,4 +104,6 @@ def test_dem_reads_our_law_file_and_agrees_on_the_force(tmp_path):
     cl = laws.emulsion(data, 9.8e-3, 3.4e-6)
     R, xi = 3.0e-6, 0.15e-6
     n = law["force_exponent"]
-    assert cl.prefactor * R ** (n - 1) * xi ** n == pytest.approx(force_N(law, 9.8e-3, R, xi), rel=1e-9)
+    assert cl.prefactor * R ** (n - 1) * xi**n == pytest.approx(
+        force_N(law, 9.8e-3, R, xi), rel=1e-9
+    )

@@ -4,6 +4,7 @@ Reference: the plant of the synthesiser (a, b). Requirement of issue 3: |b - b_p
 and |a / a_plant - 1| <= 10 % at default noise, and the fit with the detected droplets
 (before annealing) measurably worse.
 """
+
 import pytest
 
 from emulsion_fit.pipeline import fit_stack

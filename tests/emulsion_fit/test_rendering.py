@@ -1,5 +1,6 @@
 """Rendering against closed forms (volumes, facet areas, blur conservation) and the analytic
 annealing model against the exact renderer (two independent implementations)."""
+
 import numpy as np
 import pytest
 
@@ -19,10 +20,11 @@ def test_sphere_volume_matches_4_3_pi_r3_on_anisotropic_voxels(supersample, radi
     # shrink with supersampling
     tol = 0.065 * max(VOXEL) / supersample / radius
     shape = tuple(int(10 / d * supersample) for d in VOXEL)
-    occ = sphere_occupancy(np.array([[5.03, 4.91, 5.07]]), np.array([radius]), shape, VOXEL,
-                           supersample)
-    volume = occ.sum() * np.prod(VOXEL) / supersample ** 3
-    assert volume == pytest.approx(4 / 3 * np.pi * radius ** 3, rel=tol)
+    occ = sphere_occupancy(
+        np.array([[5.03, 4.91, 5.07]]), np.array([radius]), shape, VOXEL, supersample
+    )
+    volume = occ.sum() * np.prod(VOXEL) / supersample**3
+    assert volume == pytest.approx(4 / 3 * np.pi * radius**3, rel=tol)
 
 
 def test_union_of_two_spheres_volume_is_sum_minus_lens():
@@ -32,10 +34,10 @@ def test_union_of_two_spheres_volume_is_sum_minus_lens():
     ss = 2
     shape = tuple(int(13 / v * ss) for v in VOXEL)
     occ = sphere_occupancy(c, np.array([R1, R2]), shape, VOXEL, ss)
-    h1 = (d ** 2 + R1 ** 2 - R2 ** 2) / (2 * d)
+    h1 = (d**2 + R1**2 - R2**2) / (2 * d)
     lens = lens_cap_volume(R1, h1) + lens_cap_volume(R2, d - h1)
-    exact = 4 / 3 * np.pi * (R1 ** 3 + R2 ** 3) - lens
-    assert occ.sum() * np.prod(VOXEL) / ss ** 3 == pytest.approx(exact, rel=2e-3)
+    exact = 4 / 3 * np.pi * (R1**3 + R2**3) - lens
+    assert occ.sum() * np.prod(VOXEL) / ss**3 == pytest.approx(exact, rel=2e-3)
 
 
 @pytest.mark.parametrize("normal", [(0, 0, 1), (1, 0, 0), (0.6, 0.0, 0.8), (0.48, 0.6, 0.64)])
@@ -46,7 +48,7 @@ def test_facet_weight_integrates_to_pi_r2_t_for_tilted_discs(normal):
     r, t = 1.1, 0.4
     shape = tuple(int(6 / v * 2) for v in VOXEL)
     fw = facet_weight(np.array([[3.0, 3.0, 3.0]]), n[None], np.array([r]), t, shape, VOXEL, 2)
-    assert fw.sum() * np.prod(VOXEL) / 8 == pytest.approx(np.pi * r ** 2 * t, rel=2e-3)
+    assert fw.sum() * np.prod(VOXEL) / 8 == pytest.approx(np.pi * r**2 * t, rel=2e-3)
 
 
 def test_blur_conserves_facet_signal_so_excess_integral_is_contrast_t_area():
@@ -78,5 +80,5 @@ def test_analytic_blurred_sphere_agrees_with_exact_renderer():
     exact = render_image_model(shape, VOXEL, PSF, c, R, 30, 90, supersample=2)
     analytic = model_image(shape, c, R, VOXEL, PSF, 30, 60)
     diff = analytic - exact
-    assert np.sqrt(np.mean(diff ** 2)) < 0.3  # grey levels, for a contrast of 60
+    assert np.sqrt(np.mean(diff**2)) < 0.3  # grey levels, for a contrast of 60
     assert np.abs(diff).max() < 2.0
