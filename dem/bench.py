@@ -213,6 +213,7 @@ def _entry(case, steps):
         "time_step_s": case["dt"],
         "rebuilds": case["rebuilds"],
         "neighbour_list_build_s": case["build_s"],
+        "unbalanced_force_ratio": measure.unbalanced_force_ratio(settled.force, case["network"]),
         "particle_state_bytes_per_particle": case["state_bytes"],
         "neighbour_list_bytes_per_particle": case["list_bytes"],
     }

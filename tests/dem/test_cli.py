@@ -143,6 +143,7 @@ def test_bench_prints_the_promised_figures(capsys, tmp_path, monkeypatch):
     (entry,) = out["results"]
     assert len(entry["wall_s_all"]) == 2 and entry["wall_s"] == min(entry["wall_s_all"])
     assert 0 < entry["neighbour_list_build_s"] < entry["wall_s"]
+    assert 0 <= entry["unbalanced_force_ratio"] < 0.1
     assert main(["bench", "--repeat", "0"]) == 2
 
 
