@@ -64,13 +64,14 @@ class State:
 
 
 def at_rest(position, radius, density, box_length, frictional) -> State:
-    """A state with zero velocities (and spins) and forces not yet computed."""
+    """A state with zero velocities (and spins) and forces not yet computed; it holds copies
+    of ``position`` and ``radius``, so that running it leaves the caller's arrays alone."""
     mass = density * 4.0 / 3.0 * math.pi * radius**3
     n = len(radius)
     return State(
-        position=np.ascontiguousarray(position, float),
+        position=np.array(position, float, order="C"),
         velocity=np.zeros((n, 3)),
-        radius=np.ascontiguousarray(radius, float),
+        radius=np.array(radius, float, order="C"),
         mass=mass,
         box_length=float(box_length),
         force=np.zeros((n, 3)),

@@ -6,8 +6,9 @@ import numpy as np
 import pytest
 
 from dem import laws, measure
+from dem.engine import Engine, at_rest
 
-from .builders import GLASS, engine_for, overlapping_packing, paper_emulsion_law
+from .builders import GLASS, R_GRAIN, RHO_GRAIN, engine_for, overlapping_packing, paper_emulsion_law
 
 
 def total_energy(engine):
@@ -219,3 +220,12 @@ def test_free_flight_and_damping_without_contacts():
     np.testing.assert_allclose(e.state.velocity, v * q**steps, rtol=1e-12)
     travelled = v * e.time_step * (1 - a) * (1 - q**steps) / (1 - q)
     np.testing.assert_allclose(e.state.position % box, (x + travelled) % box, rtol=0, atol=1e-15)
+
+
+def test_a_state_at_rest_does_not_move_the_callers_arrays():
+    x, r, box = overlapping_packing(50, 0.66, 3)
+    x0 = x.copy()
+    state = at_rest(x, r, RHO_GRAIN, box, False)
+    Engine(state, laws.linear(9.8e-3, R_GRAIN), 1e-9, 0.0, 0.2 * R_GRAIN).advance(20)
+    np.testing.assert_array_equal(x, x0)
+    assert np.any(state.position != x0)
