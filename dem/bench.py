@@ -12,6 +12,7 @@ from __future__ import annotations
 import math
 import os
 import time
+import warnings
 from pathlib import Path
 
 import h5py
@@ -70,6 +71,13 @@ def dense_packing(n, phi=BENCH_PHI, seed=7):
     n_compress = math.ceil((box - target) / 2e-3)
     engine.advance(n_compress, (target - box) / n_compress)
     result = fire(engine, EQUILIBRIUM_TOLERANCE)
+    if not result.converged:
+        warnings.warn(
+            f"bench packing N = {n}: FIRE stopped after {result.steps} steps at an unbalanced "
+            f"force ratio of {result.unbalanced_force_ratio:.2g} (wanted < "
+            f"{EQUILIBRIUM_TOLERANCE:g}); the frictionless laws may flow while timed",
+            stacklevel=2,
+        )
     wrap_into_box(state.position, state.box_length)
     with h5py.File(path, "w") as f:
         f["position"] = state.position
