@@ -81,7 +81,8 @@ def fire(
     ratio, done = _ratio(engine), 0
     try:
         while ratio >= tolerance and done < max_steps:
-            for _ in range(min(check_every, max_steps - done)):
+            chunk = min(check_every, max_steps - done)
+            for _ in range(chunk):
                 engine.advance(1)
                 if steer(s.velocity, s.force, alpha) > 0.0:
                     uphill_free += 1
@@ -91,7 +92,7 @@ def fire(
                 else:  # going uphill: steer stopped every particle
                     engine.time_step *= _F_DEC
                     alpha, uphill_free = _ALPHA_START, 0
-            done += min(check_every, max_steps - done)
+            done += chunk
             ratio = _ratio(engine)
     finally:
         engine.time_step, engine.damping_rate = dt0, damping
