@@ -576,7 +576,7 @@ def polish_exact(
     covariance : ndarray, shape (N, 4, 4)
         Only with ``return_covariance``: sigma^2 (J^T W J)^-1 of (z, y, x, R) per droplet, um^2.
     """
-    from .reconstruction import render_image_model
+    from .reconstruction import render_facets, render_image_model
 
     vox = np.asarray(stack.voxel_size_um, float)
     s2 = effective_sigma_um(stack.psf_sigma_um, vox) ** 2
@@ -610,22 +610,8 @@ def polish_exact(
             pts, nrm, _ = contact_geometry(
                 params[fp[:, 0], :3], params[fp[:, 1], :3], params[fp[:, 0], 3], params[fp[:, 1], 3]
             )
-            fac = render_image_model(
-                stack.shape,
-                vox,
-                stack.psf_sigma_um,
-                np.zeros((0, 3)),
-                np.zeros(0),
-                0.0,
-                0.0,
-                1.0,
-                dict(
-                    points_um=pts,
-                    normals=nrm,
-                    radii_um=np.sqrt(np.clip(facet_areas_um2, 0, None) / np.pi),
-                    thickness_um=facet_thickness_um,
-                ),
-                supersample=2,
+            fac = render_facets(
+                stack.shape, vox, stack.psf_sigma_um, pts, nrm, facet_areas_um2, facet_thickness_um
             ).astype(np.float64)
         # model = bg + k occ + (I_facet - bg - k) F is linear in (bg, k): fit them with the facets
         # in place, otherwise the facets' tails inflate the droplet level and every droplet shrinks

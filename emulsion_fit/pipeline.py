@@ -20,7 +20,7 @@ from .contacts import Contacts, measure_contacts
 from .detection import detect_droplets, estimate_grey_levels
 from .fit import fit_power_law
 from .lawfile import law_from_fit
-from .reconstruction import render_image_model
+from .reconstruction import render_facets, render_image_model
 
 DEFAULT_OPTIONS = dict(
     n_sweeps=60,
@@ -193,22 +193,14 @@ def _measure(
             if matched
             else con.area_mea_um2[ok]
         )
-        fac = render_image_model(
+        fac = render_facets(
             stack.shape,
             stack.voxel_size_um,
             stack.psf_sigma_um,
-            np.zeros((0, 3)),
-            np.zeros(0),
-            0.0,
-            0.0,
-            1.0,
-            dict(
-                points_um=pts,
-                normals=nrm,
-                radii_um=np.sqrt(a_model / np.pi),
-                thickness_um=facet_thickness_um,
-            ),
-            supersample=2,
+            pts,
+            nrm,
+            a_model,
+            facet_thickness_um,
         )
         fac_grey = ((facet_grey - bg - contrast) * fac).astype(np.float32)
         if matched:

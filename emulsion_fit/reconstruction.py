@@ -240,6 +240,39 @@ def render_image_model(
     )
 
 
+def render_facets(shape, voxel_size_um, psf_sigma_um, points_um, normals, areas_um2, thickness_um):
+    """Image model (float32, 0 to 1) of contact facets alone: discs of the given areas.
+
+    Parameters
+    ----------
+    shape, voxel_size_um, psf_sigma_um
+        As for :func:`render_image_model`.
+    points_um, normals : ndarray, shape (M, 3)
+        Facet centres (um) and unit normals.
+    areas_um2 : ndarray, shape (M,)
+        Disc areas (um^2); negative ones are drawn as empty.
+    thickness_um : float
+        Facet thickness (um).
+    """
+    return render_image_model(
+        shape,
+        voxel_size_um,
+        psf_sigma_um,
+        np.zeros((0, 3)),
+        np.zeros(0),
+        0.0,
+        0.0,
+        1.0,
+        dict(
+            points_um=points_um,
+            normals=normals,
+            radii_um=np.sqrt(np.clip(areas_um2, 0, None) / np.pi),
+            thickness_um=thickness_um,
+        ),
+        supersample=2,
+    )
+
+
 def effective_sigma_um(psf_sigma_um, voxel_size_um):
     """PSF plus voxel averaging as one Gaussian: sigma_eff^2 = sigma_psf^2 + d^2 / 12 per axis."""
     return np.sqrt(
