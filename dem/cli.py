@@ -1,4 +1,5 @@
-"""Command line: ``dem run``, ``dem measure``, ``dem plot``, ``dem bench``, ``dem demo``.
+"""Command line: ``dem run``, ``dem study``, ``dem analyze``, ``dem measure``, ``dem plot``,
+``dem bench``, ``dem demo``.
 
 Errors in inputs print one line naming the file, the field and the allowed range, and
 exit with status 2; a blow-up exits with status 3 after saving the last good state.
@@ -15,6 +16,7 @@ from pathlib import Path
 from . import __version__
 
 DATA = Path(__file__).parent / "data"
+PRESETS = DATA / "studies"
 DEMO_SCENES = ("emulsion_small.toml", "granular_small.toml")
 DEMO_STACK = "small_b078_seed3.h5"  # synthetic confocal stack with the paper's planted law
 
@@ -244,6 +246,35 @@ def cmd_demo(args):
     return 0
 
 
+def cmd_study(args):
+    from .study.runner import run_study
+    from .study.studyfile import load_study
+
+    if bool(args.study) == bool(args.preset):
+        raise UsageError("give STUDY.toml or --preset quick|standard|paper, not both")
+    study = load_study(args.study or PRESETS / f"{args.preset}.toml")
+    if args.workers is not None and args.workers < 1:
+        raise UsageError(f"dem study --workers {args.workers}: must be at least 1")
+    print(
+        f"dem {__version__}: study {study.name}, {len(study.series)} series -> {args.output}",
+        file=sys.stderr,
+    )
+    result = run_study(study, args.output, workers=args.workers or 0, progress=not args.quiet)
+    series = result["series"]
+    for _, s in series.iterrows():
+        print(
+            f"  {s['series']:40s} phi_c in [{s['phi_c_bracket_low']:.5f}, "
+            f"{s['phi_c_bracket_high']:.5f}]  jammed {s['n_jammed']}, unjammed "
+            f"{s['n_unjammed']}, undecided {s['n_undecided']}"
+            + (f"  ({s['note']})" if isinstance(s["note"], str) and s["note"] else "")
+        )
+    print(
+        f"  {len(result['index'])} packings in {result['wall_s']:.0f} s; "
+        f"index {args.output}/index.csv"
+    )
+    return 0
+
+
 def cmd_plot(args):
     from .io import PackingFileError
     from .plot import plot_run
@@ -310,6 +341,14 @@ def main(argv=None):
     )
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_bench)
+
+    p = sub.add_parser("study", help="run (or continue) a study: series of packings, phi_c")
+    p.add_argument("study", nargs="?", help="study file (TOML, docs/study.md)")
+    p.add_argument("--preset", choices=("quick", "standard", "paper"), help="a bundled study")
+    p.add_argument("-o", "--output", required=True, help="study directory (resumable)")
+    p.add_argument("--workers", type=int, help="worker processes (default: all cores)")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_study)
 
     p = sub.add_parser("plot", help="plot a run's time series (pressure, Z, phi, kinetic energy)")
     p.add_argument("run", help="run file (HDF5) written by dem run")

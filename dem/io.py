@@ -25,7 +25,7 @@ from .protocol import TIMESERIES_UNITS, Run
 from .scene import SceneError, parse_scene
 
 FORMAT = "jamming-dem-run"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
 
 
 class PackingFileError(ValueError):
@@ -72,6 +72,7 @@ def write_run(path, run: Run):
         a["contact_time_s"] = run.timing.contact_time_s
         a["time_step_s"] = run.timing.time_step_s
         a["damping_rate_per_s"] = run.timing.damping_rate_per_s
+        a.update(run.annotations)
         a["box_length"] = s.box_length
         a["box_length_unit"] = "m"
         a["order_within_step"] = (
@@ -89,7 +90,7 @@ def write_run(path, run: Run):
                 "stage": s.stage,
                 "stage_step": s.stage_step,
                 "n_compress_steps": run.n_compress,
-                "box_step_m": run.box_step,
+                "initial_box_length_m": run.plan.initial_box_length_m,
             }
         )
         _dataset(g, "velocity", s.velocity, "m/s")
@@ -123,23 +124,37 @@ def write_run(path, run: Run):
     os.replace(tmp, path)
 
 
-def resume(path, threads=None) -> Run:
-    """Rebuild a :class:`~dem.protocol.Run` from its output file, at its last checkpoint."""
+def resume(path, threads=None, scene=None) -> Run:
+    """Rebuild a :class:`~dem.protocol.Run` from its output file, at its last checkpoint.
+
+    ``scene`` replaces the stored scene: a study branches a packing off a stored
+    compression state by resuming it with another target phi and relaxation. It must agree
+    with the stored scene in everything that shaped the path so far.
+    """
     path = Path(path)
     with _open(path, "run file") as f:
         if f.attrs.get("format") != FORMAT:
             raise PackingFileError(
                 f"{path}: attribute 'format' is not '{FORMAT}': not a dem run file"
             )
+        if f.attrs.get("format_version") != FORMAT_VERSION:
+            raise PackingFileError(
+                f"{path}: format_version {f.attrs.get('format_version')} cannot be resumed by "
+                f"this version (format_version {FORMAT_VERSION})"
+            )
         law_json = f.attrs["law_file_json"]
         try:
-            scene = parse_scene(
+            stored = parse_scene(
                 f.attrs["scene_toml"],
                 source=f"{path} (stored scene)",
                 law_data=json.loads(law_json) if law_json else None,
             )
         except SceneError as err:
             raise PackingFileError(str(err)) from None
+        if scene is not None:
+            _check_same_path(stored, scene, path)
+        else:
+            scene = stored
         g = f["state"]
         frictional = "angular_velocity" in g
         state = State(
@@ -164,13 +179,30 @@ def resume(path, threads=None) -> Run:
             scene,
             state,
             timeseries=series,
-            n_compress=int(g.attrs["n_compress_steps"]),
-            box_step=float(g.attrs["box_step_m"]),
+            initial_box_length=float(g.attrs["initial_box_length_m"]),
             threads=threads or int(f.attrs["threads"]),
             from_checkpoint=True,
         )
         run.status = str(f.attrs["status"])
+        run.annotations = {k: str(v) for k, v in f.attrs.items() if k.startswith("study_")}
         return run
+
+
+def _check_same_path(stored, scene, path):
+    """A branch may change the target and the relaxation, nothing that made the path."""
+    a, b = stored.as_dict(), scene.as_dict()
+    for d in (a, b):
+        d.pop("source")
+        d["protocol"] = {
+            k: v for k, v in d["protocol"].items() if k not in ("target_phi", "relaxation")
+        }
+        d["run"].pop("threads")
+    for table in a:
+        if a[table] != b[table]:
+            raise PackingFileError(
+                f"{path}: [{table}] of {scene.source} differs from the stored scene; a run "
+                "resumes under another scene only with another target_phi or relaxation"
+            )
 
 
 def read_packing(path):

@@ -177,6 +177,19 @@ def unbalanced_force_ratio(net_force, network: ContactNetwork) -> float:
     return mean_net / float(np.mean(np.linalg.norm(network.force, axis=1)))
 
 
+def unbalanced_torque_ratio(net_torque, network: ContactNetwork, radius) -> float:
+    """Mean |net torque| on non-floaters over (mean contact force x mean radius).
+
+    The rotational counterpart of :func:`unbalanced_force_ratio`; nan without contacts.
+    """
+    if network.n_contacts == 0:
+        return math.nan
+    touching = network.contacts_per_particle > 0
+    mean_net = float(np.mean(np.linalg.norm(net_torque[touching], axis=1)))
+    scale = float(np.mean(np.linalg.norm(network.force, axis=1))) * float(np.mean(radius))
+    return mean_net / scale
+
+
 def participation_number(network: ContactNetwork) -> float:
     """Gamma = (M sum q_i^2)^-1 with q_i = f_i / sum f (paper Eq. 11); 1 if homogeneous."""
     f = np.linalg.norm(network.force, axis=1)

@@ -3,10 +3,16 @@ rate to phi, then constant-volume relaxation until the pressure is steady.
 
 The compression rate is a strain per step: the box side shrinks by
 ``compression_rate_diameter_per_step`` mean diameters every step ("compressing 1e-7 of a
-particle diameter per MD step in one spatial direction", Sec. IV A), with the last step's
-size adjusted so that the target phi is reached exactly. Each sample (every
-``sample_interval_steps``) measures the packing, checks for a blow-up and, during the
-relaxation, applies the steadiness criterion of :func:`relaxation_verdict`.
+particle diameter per MD step in one spatial direction", Sec. IV A); an optional faster rate
+applies to the contact-free gas below ``gas_phi``. Every step but the last is independent of
+the target (:class:`CompressionPlan`), so that compressions of one scene to phi_1 < phi_2
+follow the same path until phi_1; only the last step is shortened to land on target_phi.
+Each sample (every ``sample_interval_steps``) measures the packing, checks for a blow-up and,
+during the relaxation, applies the steadiness criterion of :func:`relaxation_verdict`.
+
+The neighbour list is rebuilt at every checkpoint step and at the end of the compression,
+with or without a writer: the order of the pair sums follows the list, so a state stored
+at those points and resumed (a restart, or a study's branch) reproduces the run bit for bit.
 """
 
 from __future__ import annotations
@@ -36,6 +42,8 @@ TIMESERIES_UNITS = {
     "elastic_energy_J": "J",
     "max_overlap_fraction": "xi / min(R_i, R_j)",
     "unbalanced_force_ratio": "1",
+    "unbalanced_torque_ratio": "1 (mean |net torque| / (mean contact force x mean radius))",
+    "rotational_kinetic_energy_J": "J",
 }
 STAGES = ("compress", "relax")
 
@@ -93,14 +101,60 @@ def initial_state(scene: Scene) -> State:
     return at_rest(position, radius, p.density_kg_per_m3, box, scene.contact_law().frictional)
 
 
-def compression_plan(scene: Scene, state: State) -> tuple[int, float]:
-    """(number of compression steps, box change per step in m) from the gas to target phi."""
-    target = box_length_for(state.radius, scene.protocol.target_phi)
-    per_step = (
-        scene.protocol.compression_rate_diameter_per_step * 2.0 * float(np.mean(state.radius))
-    )
-    n = max(1, math.ceil((state.box_length - target) / per_step))
-    return n, (target - state.box_length) / n
+@dataclass(frozen=True)
+class CompressionPlan:
+    """The box steps from the gas to target phi.
+
+    ``segments`` are runs of full steps ``(count, box change per step in m)``, computed from
+    the initial box and the rates alone: the first ``count`` steps of a segment are the same
+    for every target that lies beyond it. One last step, of whatever size lands the box on
+    ``target_box_length_m``, closes the compression.
+    """
+
+    initial_box_length_m: float
+    target_box_length_m: float
+    segments: tuple[tuple[int, float], ...]
+
+    @property
+    def n_steps(self) -> int:
+        return sum(n for n, _ in self.segments) + 1
+
+    def box_step(self, stage_step, box_length) -> tuple[float, int]:
+        """``(box change per step (m), steps left at that size)`` at ``stage_step``."""
+        done = 0
+        for n, step in self.segments:
+            if stage_step < done + n:
+                return step, done + n - stage_step
+            done += n
+        return self.target_box_length_m - box_length, 1
+
+    def shared_steps(self, other: "CompressionPlan") -> int:
+        """Number of leading steps this plan and ``other`` take alike."""
+        shared = 0
+        for (n, step), (m, other_step) in zip(self.segments, other.segments):
+            if step != other_step:
+                break
+            shared += min(n, m)
+            if n != m:
+                break
+        return shared
+
+
+def compression_plan(scene: Scene, radius, initial_box_length) -> CompressionPlan:
+    """The :class:`CompressionPlan` of ``scene`` for particles of ``radius`` (m)."""
+    pr = scene.protocol
+    diameter = 2.0 * float(np.mean(radius))
+    target = box_length_for(radius, pr.target_phi)
+    box, segments = float(initial_box_length), []
+    if pr.gas_compression_rate_diameter_per_step is not None:
+        switch = max(box_length_for(radius, pr.gas_phi), target)
+        step = pr.gas_compression_rate_diameter_per_step * diameter
+        n = max(0, math.floor((box - switch) / step))
+        segments.append((n, -step))
+        box -= n * step
+    step = pr.compression_rate_diameter_per_step * diameter
+    segments.append((max(0, math.floor((box - target) / step)), -step))
+    return CompressionPlan(float(initial_box_length), target, tuple(segments))
 
 
 def relaxation_verdict(
@@ -111,16 +165,21 @@ def relaxation_verdict(
     zero_pressure,
     unbalanced=math.nan,
     unbalanced_tolerance=math.inf,
+    rotational_energy_fraction=math.nan,
+    rotational_energy_tolerance=math.inf,
 ):
     """Is the relaxation over? Returns ``(verdict, drift)``.
 
     ``verdict`` is ``"zero_pressure"`` when the pressure stayed at or below
     ``zero_pressure`` over the whole last window (the packing is below jamming),
     ``"steady"`` when the linear trend of the pressure over the window changes it by less
-    than ``tolerance`` of its mean and the last unbalanced-force ratio is below
-    ``unbalanced_tolerance``, else ``None``. ``drift`` is that relative change over one
-    window (nan until the samples span a window). Judging the trend, not two end points,
-    keeps slowly creeping packings near phi_c from passing as steady (pitfalls).
+    than ``tolerance`` of its mean, the last unbalanced ratio (force, and for frictional
+    packings torque) is below ``unbalanced_tolerance`` and the rotational kinetic energy is
+    below ``rotational_energy_tolerance`` of the elastic energy, else ``None``. ``drift`` is
+    that relative change over one window (nan until the samples span a window). Judging the
+    trend, not two end points, keeps slowly creeping packings near phi_c from passing as
+    steady (pitfalls); the rotational check keeps a frictional packing whose spins are still
+    ringing (the damping acts on translations only) from passing as static.
     """
     step = np.asarray(step, float)
     pressure = np.asarray(pressure, float)
@@ -134,7 +193,8 @@ def relaxation_verdict(
         return "zero_pressure", 0.0
     slope = np.polyfit(s - s[0], p, 1)[0]
     drift = abs(slope) * window_steps / abs(np.mean(p))
-    if drift < tolerance and not (unbalanced >= unbalanced_tolerance):
+    spinning = rotational_energy_fraction >= rotational_energy_tolerance
+    if drift < tolerance and not (unbalanced >= unbalanced_tolerance) and not spinning:
         return "steady", drift
     return None, drift
 
@@ -152,8 +212,7 @@ class Run:
         state: State,
         *,
         timeseries=None,
-        n_compress=None,
-        box_step=None,
+        initial_box_length=None,
         threads=None,
         from_checkpoint=False,
     ):
@@ -161,9 +220,11 @@ class Run:
         self.state = state
         self.law = scene.contact_law()
         self.timing = timing(scene, state)
-        if n_compress is None:
-            n_compress, box_step = compression_plan(scene, state)
-        self.n_compress, self.box_step = n_compress, box_step
+        self.plan = compression_plan(
+            scene,
+            state.radius,
+            state.box_length if initial_box_length is None else initial_box_length,
+        )
         self.timeseries = timeseries or {k: [] for k in TIMESERIES_UNITS}
         self.engine = Engine(
             state,
@@ -176,6 +237,8 @@ class Run:
         )
         self.status = "running"
         self.diagnosis = ""
+        # written into the run file as attributes (a study's series and role)
+        self.annotations: dict[str, str] = {}
         self.drift = math.nan
         chosen = scene.protocol.relaxation.zero_pressure_Pa
         # below jamming the pressure decays to nothing; 1e-9 of G (grains) or of sigma/R
@@ -221,6 +284,14 @@ class Run:
             if net.n_contacts
             else 0.0,
             "unbalanced_force_ratio": measure.unbalanced_force_ratio(s.force, net),
+            "unbalanced_torque_ratio": measure.unbalanced_torque_ratio(s.torque, net, s.radius)
+            if s.torque is not None
+            else 0.0,
+            "rotational_kinetic_energy_J": measure.kinetic_energy(
+                np.zeros(0), np.zeros((0, 3)), s.inertia, s.angular_velocity
+            )
+            if s.angular_velocity is not None
+            else 0.0,
         }
         for k, v in row.items():
             self.timeseries[k].append(v)
@@ -264,7 +335,8 @@ class Run:
         sc = self.scene
         rx = sc.protocol.relaxation
         every = sc.run.sample_interval_steps
-        total = self.n_compress + rx.max_steps
+        n_compress = self.n_compress
+        total = n_compress + rx.max_steps
         bar = tqdm(
             total=total,
             initial=min(self._steps_in_protocol(), total),
@@ -279,17 +351,22 @@ class Run:
         previous = self._last_row()
         while True:
             s = self.state
-            if s.stage == "compress" and s.stage_step >= self.n_compress:
+            if s.stage == "compress" and s.stage_step >= n_compress:
                 s.stage, s.stage_step = "relax", 0
+                self.engine.rebuild()  # a fixed point of the protocol: see the module notes
             if s.stage == "relax":
                 verdict, self.drift = self._verdict()
                 if verdict is not None or s.stage_step >= rx.max_steps:
                     self.status = verdict or "budget_exhausted"
                     break
-            stage_length = self.n_compress if s.stage == "compress" else rx.max_steps
-            n = min(every - s.step % every, stage_length - s.stage_step)
-            self.engine.advance(n, self.box_step if s.stage == "compress" else 0.0)
+            if s.stage == "compress":
+                box_step, left = self.plan.box_step(s.stage_step, s.box_length)
+            else:
+                box_step, left = 0.0, rx.max_steps - s.stage_step
+            n = min(every - s.step % every, left)
+            self.engine.advance(n, box_step)
             bar.update(n)
+            stage_length = n_compress if s.stage == "compress" else rx.max_steps
             if s.step % every and s.stage_step < stage_length:
                 continue  # sample on multiples of the interval and at the end of a stage
             row = self.sample()
@@ -307,9 +384,11 @@ class Run:
                 raise BlowUp(self.diagnosis, last_good)
             previous = row
             last_good = self._snapshot()
-            if writer and s.step % sc.run.checkpoint_interval_steps == 0:
-                writer(self)
-                # rebuild so a resumed run starts from the very same neighbour list
+            if s.step % sc.run.checkpoint_interval_steps == 0:
+                if writer:
+                    writer(self)
+                # rebuilt with or without a writer, so that a resumed run, or a branch
+                # started from this state, sees the very same neighbour list
                 self.engine.rebuild()
             bar.set_postfix(
                 phi=f"{row['phi']:.4f}",
@@ -322,6 +401,11 @@ class Run:
             writer(self)
         return self.status
 
+    @property
+    def n_compress(self) -> int:
+        """Steps of the compression stage."""
+        return self.plan.n_steps
+
     def _steps_in_protocol(self):
         s = self.state
         return s.stage_step + (self.n_compress if s.stage == "relax" else 0)
@@ -330,7 +414,11 @@ class Run:
         ts, rx = self.timeseries, self.scene.protocol.relaxation
         stage = np.asarray(ts["stage"])
         relax = stage == 1
-        unbalanced = ts["unbalanced_force_ratio"][-1] if ts["step"] else math.nan
+        unbalanced = rotational = math.nan
+        if ts["step"]:
+            unbalanced = max(ts["unbalanced_force_ratio"][-1], ts["unbalanced_torque_ratio"][-1])
+            elastic = ts["elastic_energy_J"][-1]
+            rotational = ts["rotational_kinetic_energy_J"][-1] / elastic if elastic > 0 else 0.0
         return relaxation_verdict(
             np.asarray(ts["step"])[relax],
             np.asarray(ts["pressure_Pa"])[relax],
@@ -339,6 +427,8 @@ class Run:
             self.zero_pressure_Pa,
             unbalanced,
             rx.unbalanced_force_tolerance,
+            rotational,
+            rx.rotational_energy_tolerance,
         )
 
     def _last_row(self):

@@ -61,6 +61,7 @@ class Relaxation:
     window_steps: int
     pressure_tolerance: float
     unbalanced_force_tolerance: float
+    rotational_energy_tolerance: float
     zero_pressure_Pa: float | None
 
 
@@ -71,6 +72,8 @@ class Protocol:
     compression_rate_diameter_per_step: float
     compression_rate_m_per_s: float | None
     relaxation: Relaxation
+    gas_compression_rate_diameter_per_step: float | None = None
+    gas_phi: float | None = None
 
 
 @dataclass(frozen=True)
@@ -282,6 +285,13 @@ def parse_scene(text, source="<scene>", base_dir=".", law_data=None) -> Scene:
             )
     else:
         per_step = pr.number("compression_rate_diameter_per_step", 0.0, 1e-2)
+    gas_rate = pr.get("gas_compression_rate_diameter_per_step")
+    gas_phi = None
+    if gas_rate is not None:
+        gas_rate = pr.number("gas_compression_rate_diameter_per_step", per_step, 1e-2)
+        gas_phi = pr.number("gas_phi", initial_phi, 0.6)
+    elif pr.get("gas_phi") is not None:
+        pr.fail("gas_phi", pr.get("gas_phi"), "needs gas_compression_rate_diameter_per_step")
     rx = _Table(pr.data, "relaxation", source)
     rx.name = "protocol.relaxation"
     pr.used.add("relaxation")
@@ -291,12 +301,13 @@ def parse_scene(text, source="<scene>", base_dir=".", law_data=None) -> Scene:
         window_steps=rx.number("window_steps", 1, 1e10, 20_000, integer=True, lo_open=False),
         pressure_tolerance=rx.number("pressure_tolerance", 0.0, 1.0, 1e-3),
         unbalanced_force_tolerance=rx.number("unbalanced_force_tolerance", 0.0, math.inf, 1e-2),
+        rotational_energy_tolerance=rx.number("rotational_energy_tolerance", 0.0, math.inf, 1e-3),
         zero_pressure_Pa=None  # default: a fraction of the law's modulus scale, see protocol
         if rx.get("zero_pressure_Pa") is None
         else rx.number("zero_pressure_Pa", 0.0, 1e12, lo_open=False),
     )
     rx.finish()
-    protocol = Protocol(initial_phi, target_phi, per_step, m_per_s, relaxation)
+    protocol = Protocol(initial_phi, target_phi, per_step, m_per_s, relaxation, gas_rate, gas_phi)
 
     ig = _Table(data, "integrator", source)
     fraction = ig.get("time_step_fraction", 0.1)

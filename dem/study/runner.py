@@ -1,0 +1,379 @@
+"""Run a study: one compression per series, packings branched off it, phi_c by bisection.
+
+Layout of a study directory::
+
+    DIR/study.toml                      the study file as given
+    DIR/law_fitted.json                 the law fitted from the study's stack, if it names one
+    DIR/SERIES/compress.h5              the series' compression (a run file, resumable)
+    DIR/SERIES/path/step_K.h5           compression states at checkpoint steps K
+    DIR/SERIES/phi_0.6412345.h5         one run file per relaxed packing
+    DIR/index.csv                       one row per packing (dem.study.index.packing_row)
+    DIR/series.csv                      one row per series: the phi_c bracket
+
+**Branching.** Every compression step but the last is independent of the target
+(:class:`dem.protocol.CompressionPlan`), and the protocol rebuilds its neighbour list at
+every checkpoint step, so a packing at phi is the series' state at the last stored
+checkpoint before phi's own last step, resumed with phi's scene: bit for bit the packing an
+independent ``dem run`` of that scene makes.
+
+**Resuming.** Every decision is a function of finished run files, so running the study
+again replays the same decisions: finished packings are read, not run; a packing or a
+compression killed half way resumes from its last checkpoint.
+
+Jobs run in worker processes started with ``spawn`` (numba's OpenMP layer is not fork-safe),
+each with ``cores // workers`` threads; the chunking of the force sums is the scene's
+``[run] threads``, so the numbers do not depend on the number of workers.
+"""
+
+from __future__ import annotations
+
+import math
+import multiprocessing
+import os
+import shutil
+import time
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from dataclasses import dataclass
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pandas as pd
+from tqdm import tqdm
+
+from .index import packing_row, verdict_of
+from .studyfile import Series, Study
+
+COMPRESS = "compress.h5"
+# the first scan of an auto series is centred on the onset of rigidity seen during the
+# compression: the first sample with a pressure above this fraction of the law's modulus
+# scale and at least d + 1 = 4 contacts per particle (floaters excluded); a gas compressed
+# fast has collision pressure, but not four contacts a particle
+ONSET_PRESSURE_FRACTION = 1e-6
+ONSET_COORDINATION = 4.0
+
+
+def _phi_name(phi):
+    return f"phi_{phi:.7f}.h5"
+
+
+def _round_phi(phi):
+    return round(float(phi), 7)
+
+
+# -- jobs (run in worker processes) ---------------------------------------------------------
+def compress_job(spec: dict) -> dict:
+    """Compress a series from the gas to phi_max, storing states along the path."""
+    from .. import io
+    from ..protocol import Run
+    from ..scene import parse_scene
+
+    out = Path(spec["dir"])
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "path").mkdir(exist_ok=True)
+    target = out / COMPRESS
+    done = target.exists() and _status(target) == "compressed"
+    if not done:
+        if target.exists():
+            run = io.resume(target)
+        else:
+            run = Run.start(parse_scene(spec["scene_toml"], spec["source"], spec["base_dir"]))
+        run.annotations = {"study_series": spec["series"], "study_role": "compression"}
+        path_phi_min = spec["path_phi_min"]
+
+        def writer(r):
+            io.write_run(target, r)
+            s = r.state
+            if s.stage == "compress" and s.step % r.scene.run.checkpoint_interval_steps == 0:
+                if r.timeseries["phi"][-1] >= path_phi_min:
+                    shutil.copyfile(target, out / "path" / f"step_{s.step:012d}.h5")
+
+        run.execute(writer=writer, progress=False)
+        run.status = "compressed"
+        io.write_run(target, run)
+    return compression_summary(out, spec["pressure_scale_Pa"])
+
+
+def compression_summary(series_dir, pressure_scale_Pa) -> dict:
+    """Stored path states and the onset of rigidity seen during the compression."""
+    series_dir = Path(series_dir)
+    with h5py.File(series_dir / COMPRESS, "r") as f:
+        phi = f["timeseries/phi"][...]
+        pressure = f["timeseries/pressure_Pa"][...]
+        stage = f["timeseries/stage"][...]
+        z = f["timeseries/coordination_number"][...]
+    rigid = (stage == 0) & (pressure > ONSET_PRESSURE_FRACTION * pressure_scale_Pa)
+    rigid &= z >= ONSET_COORDINATION
+    onset = float(phi[np.argmax(rigid)]) if rigid.any() else math.nan
+    states = sorted(
+        (int(p.stem.split("_")[1]), str(p)) for p in (series_dir / "path").glob("step_*.h5")
+    )
+    return {"onset_phi": onset, "path_states": states}
+
+
+def packing_job(spec: dict) -> dict:
+    """Relax one packing of a series at target phi; returns its index row."""
+    from .. import io
+    from ..protocol import BlowUp, Run, compression_plan
+    from ..scene import parse_scene
+
+    out = Path(spec["file"])
+    if out.exists() and _status(out) not in ("running",):
+        return packing_row(out)
+    if out.exists():
+        run = io.resume(out)
+    else:
+        scene = parse_scene(spec["scene_toml"], spec["source"], spec["base_dir"])
+        series_scene = parse_scene(spec["series_scene_toml"], spec["source"], spec["base_dir"])
+        with h5py.File(Path(spec["series_dir"]) / COMPRESS, "r") as f:
+            radius = f["radius"][...]
+            initial_box = float(f["state"].attrs["initial_box_length_m"])
+        shared = compression_plan(scene, radius, initial_box).shared_steps(
+            compression_plan(series_scene, radius, initial_box)
+        )
+        usable = [p for step, p in spec["path_states"] if step <= shared]
+        run = io.resume(usable[-1], scene=scene) if usable else Run.start(scene)
+    run.annotations = {"study_series": spec["series"], "study_role": spec["role"]}
+    try:
+        run.execute(writer=lambda r: io.write_run(out, r), progress=False)
+    except BlowUp:
+        pass  # the run file holds the diagnosis and the last good state; verdict "failed"
+    return packing_row(out)
+
+
+def _status(path) -> str:
+    try:
+        with h5py.File(path, "r") as f:
+            return str(f.attrs["status"])
+    except (OSError, KeyError):
+        return "missing"
+
+
+# -- series logic (in the main process) -----------------------------------------------------
+@dataclass
+class Job:
+    kind: str  # "compress" or "packing"
+    spec: dict
+    label: str
+
+
+def bracket(rows) -> tuple[float, float]:
+    """(highest unjammed phi below the lowest jammed phi, lowest jammed phi); nan if absent."""
+    jammed = [r["phi"] for r in rows if r["verdict"] == "jammed"]
+    low = min(jammed) if jammed else math.nan
+    unjammed = [r["phi"] for r in rows if r["verdict"] == "unjammed" and not r["phi"] >= low]
+    return (max(unjammed) if unjammed else math.nan), low
+
+
+class SeriesDriver:
+    """Decides a series' packings from the finished ones (a generator of job batches)."""
+
+    def __init__(self, study: Study, series: Series, out: Path, law_file=None):
+        self.study, self.series, self.out = study, series, out / series.key
+        self.law_file = law_file
+        self.rows: list[dict] = []
+        self.note = ""
+        scene = series.scene_at(law_file=law_file)
+        self.pressure_scale = scene.contact_law().pressure_scale_Pa
+        self.phi_max = series.phi_max
+        self.path_states: list = []
+
+    def _packing(self, phi, role) -> Job:
+        phi = _round_phi(phi)
+        s = self.series
+        spec = {
+            "file": str(self.out / _phi_name(phi)),
+            "scene_toml": s.scene_toml(phi, self.law_file),
+            "series_scene_toml": s.scene_toml(None, self.law_file),
+            "source": f"series {s.key} at phi = {phi:.7f}",
+            "base_dir": s.base_dir,
+            "series_dir": str(self.out),
+            "path_states": self.path_states,
+            "series": s.key,
+            "role": role,
+        }
+        return Job("packing", spec, f"{s.key} phi={phi:.5f}")
+
+    def _have(self, phi):
+        phi = _round_phi(phi)
+        return any(abs(r["target_phi"] - phi) < 5e-8 for r in self.rows)
+
+    def jobs(self):
+        s, st = self.series, self.study
+        spec = {
+            "dir": str(self.out),
+            "scene_toml": s.scene_toml(None, self.law_file, compress_only=True),
+            "source": f"series {s.key}",
+            "base_dir": s.base_dir,
+            "path_phi_min": st.path_phi_min,
+            "pressure_scale_Pa": self.pressure_scale,
+            "series": s.key,
+        }
+        (summary,) = yield [Job("compress", spec, f"{s.key} compression")]
+        self.path_states = summary["path_states"]
+        if s.targets is not None:
+            self.rows += yield [self._packing(phi, "target") for phi in s.targets]
+            return
+        # scan around the onset the compression saw, widening until phi_c is bracketed
+        onset = summary["onset_phi"]
+        if not math.isfinite(onset):
+            self.note = f"the compression to phi_max = {s.phi_max} never became rigid"
+            return
+        step = st.scan_step
+        lo_lim = max(st.path_phi_min, s.scene_at(law_file=self.law_file).protocol.initial_phi)
+        batch = [onset + k * step for k in (-2, -1, 0, 1)]
+        while True:
+            batch = [p for p in batch if lo_lim < p <= self.phi_max and not self._have(p)]
+            if batch:
+                self.rows += yield [self._packing(p, "scan") for p in batch]
+            low, high = bracket(self.rows)
+            if math.isfinite(low) and math.isfinite(high):
+                break
+            done = [r["target_phi"] for r in self.rows]
+            if not math.isfinite(high):  # nothing jammed yet: go up
+                nxt = max(done) + step
+                if nxt > self.phi_max:
+                    self.note = f"no jammed packing up to phi_max = {self.phi_max}"
+                    return
+                batch = [nxt, nxt + step]
+            else:  # nothing unjammed below the lowest jammed: go down
+                nxt = min(done) - step
+                if nxt <= lo_lim:
+                    self.note = f"jammed down to phi = {min(done):.4f}; no unjammed bracket"
+                    break
+                batch = [nxt, nxt - step]
+        # bisection along the stored path; an undecided midpoint is stepped around (the
+        # midpoints of its two halves), never counted on either side
+        while True:
+            low, high = bracket(self.rows)
+            if not (math.isfinite(low) and high - low > st.phi_resolution):
+                break
+            mid = 0.5 * (low + high)
+            batch = [mid] if not self._have(mid) else [0.5 * (low + mid), 0.5 * (mid + high)]
+            batch = [p for p in batch if not self._have(p)]
+            if not batch:
+                self.note = f"bisection stopped by undecided states near phi = {mid:.6f}"
+                break
+            self.rows += yield [self._packing(p, "bisection") for p in batch]
+        low, high = bracket(self.rows)
+        if math.isfinite(high):
+            ladder = [high + d for d in st.ladder.deltas()]
+            ladder = [p for p in ladder if p <= self.phi_max and not self._have(p)]
+            if ladder:
+                self.rows += yield [self._packing(p, "ladder") for p in ladder]
+
+    def summary(self) -> dict:
+        low, high = bracket(self.rows)
+        verdicts = ("jammed", "unjammed", "undecided", "failed")
+        counts = {v: sum(r["verdict"] == v for r in self.rows) for v in verdicts}
+        return {
+            "series": self.series.key,
+            "group": self.series.group,
+            "phi_c_bracket_low": low,
+            "phi_c_bracket_high": high,
+            "phi_resolution": self.study.phi_resolution,
+            **{f"n_{k}": v for k, v in counts.items()},
+            "note": self.note,
+        }
+
+
+# -- the study ------------------------------------------------------------------------------
+def _spawn_pool(workers, threads_per_worker):
+    # children inherit the environment: numba reads its thread count at import
+    previous = os.environ.get("NUMBA_NUM_THREADS")
+    os.environ["NUMBA_NUM_THREADS"] = str(threads_per_worker)
+    try:
+        return ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"))
+    finally:
+        if previous is None:
+            os.environ.pop("NUMBA_NUM_THREADS")
+        else:
+            os.environ["NUMBA_NUM_THREADS"] = previous
+
+
+def _write_csv(frame: pd.DataFrame, path: Path):
+    tmp = path.with_name(path.name + ".tmp")
+    frame.to_csv(tmp, index=False)
+    os.replace(tmp, path)
+
+
+def fit_law_from_stack(study: Study, out: Path, progress=True) -> Path:
+    """The study's law fitted from its stack by emulsion_fit (once; kept in DIR)."""
+    law = out / "law_fitted.json"
+    if law.exists():
+        return law
+    from emulsion_fit.cli import main as emulsion_fit
+
+    argv = ["fit", study.stack, "-o", str(law)] + ([] if progress else ["--no-progress"])
+    if emulsion_fit(argv) != 0:
+        raise RuntimeError(f"emulsion-fit could not fit {study.stack}")
+    return law
+
+
+def run_study(study: Study, out, workers=0, progress=True) -> dict:
+    """Run (or continue) ``study`` in directory ``out``; returns the index and series tables."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "study.toml").write_text(study.text)
+    t0 = time.time()
+    law_file = None
+    if any(s.law_file_fitted for s in study.series):
+        law_file = fit_law_from_stack(study, out, progress)
+    drivers = [
+        SeriesDriver(study, s, out, law_file if s.law_file_fitted else None) for s in study.series
+    ]
+    cores = os.cpu_count() or 1
+    workers = workers or cores
+    pool = _spawn_pool(workers, max(1, cores // workers))
+    gens = {}
+    for d in drivers:
+        gens[d] = d.jobs()
+    waiting = {}  # driver -> [results or None] for its current batch
+    queue = []  # (driver, index, job)
+    running = {}
+    rows = []
+    bar = tqdm(total=0, unit="run", disable=not progress, dynamic_ncols=True, desc=study.name)
+
+    def advance(driver, results):
+        try:
+            batch = gens[driver].send(results) if results is not None else next(gens[driver])
+        except StopIteration:
+            return
+        waiting[driver] = [None] * len(batch)
+        queue.extend((driver, k, job) for k, job in enumerate(batch))
+        bar.total += len(batch)
+        bar.refresh()
+
+    try:
+        for d in drivers:
+            advance(d, None)
+        while queue or running:
+            while queue and len(running) < workers:
+                driver, k, job = queue.pop(0)
+                fn = compress_job if job.kind == "compress" else packing_job
+                running[pool.submit(fn, job.spec)] = (driver, k, job)
+            bar.set_postfix_str("running: " + ", ".join(j.label for _, _, j in running.values()))
+            finished, _ = wait(list(running), return_when=FIRST_COMPLETED)
+            for fut in finished:
+                driver, k, job = running.pop(fut)
+                result = fut.result()
+                bar.update(1)
+                if job.kind == "packing":
+                    rows.append(result)
+                    _write_csv(pd.DataFrame(rows), out / "index.csv")
+                slot = waiting[driver]
+                slot[k] = result
+                if all(r is not None for r in slot):
+                    del waiting[driver]
+                    advance(driver, slot)
+    finally:
+        bar.close()
+        pool.shutdown(cancel_futures=True)
+    index = pd.DataFrame(rows)
+    series = pd.DataFrame([d.summary() for d in drivers])
+    _write_csv(index, out / "index.csv")
+    _write_csv(series, out / "series.csv")
+    return {"index": index, "series": series, "wall_s": time.time() - t0}
+
+
+__all__ = ["run_study", "packing_job", "compress_job", "bracket", "verdict_of"]

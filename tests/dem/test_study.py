@@ -1,0 +1,256 @@
+"""The study layer: target-independent compression, branching, classification, resuming."""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import h5py
+import numpy as np
+import pandas as pd
+import pytest
+
+from dem import io, parse_scene
+from dem.protocol import Run, compression_plan
+from dem.study.index import packing_row
+from dem.study.runner import bracket, compress_job, packing_job, run_study
+from dem.study.studyfile import load_study, parse_study
+
+from .builders import scene_text
+
+
+def _scene(law, target, **kw):
+    return scene_text(
+        law,
+        count=80,
+        target_phi=target,
+        rate=kw.pop("rate", 1e-3),
+        max_steps=3000,
+        window=10**6,
+        sample=250,
+        checkpoint=1000,
+        **kw,
+    )
+
+
+def test_compression_plan_is_the_same_path_for_every_target():
+    """Compressions to phi_1 < phi_2 share every step but phi_1's last (issue: one
+    compression per series); the gas schedule keeps that property."""
+    extra = "gas_compression_rate_diameter_per_step = 4e-3\ngas_phi = 0.45\n"
+    for schedule in ("", extra):
+        low = parse_scene(
+            _scene("linear", 0.62).replace(
+                "[protocol.relaxation]", schedule + "[protocol.relaxation]"
+            )
+        )
+        high = parse_scene(
+            _scene("linear", 0.70).replace(
+                "[protocol.relaxation]", schedule + "[protocol.relaxation]"
+            )
+        )
+        radius = np.full(80, 1e-6)
+        a = compression_plan(low, radius, 1e-5)
+        b = compression_plan(high, radius, 1e-5)
+        assert a.shared_steps(b) == a.n_steps - 1
+        assert b.n_steps > a.n_steps
+        box = 1e-5
+        for k in range(a.n_steps - 1):
+            step, _ = a.box_step(k, box)
+            assert step == b.box_step(k, box)[0]
+            box += step
+        last, left = a.box_step(a.n_steps - 1, box)
+        assert left == 1 and box + last == pytest.approx(a.target_box_length_m, rel=1e-14)
+
+
+@pytest.mark.parametrize("law", ["hertz_mindlin", "emulsion"])
+def test_branched_packing_equals_an_independent_run_bit_for_bit(tmp_path, law):
+    """A packing branched off a series' compression (resumed from a stored path state with
+    its own target) is the packing an independent `dem run` of its scene makes."""
+    high, low = (0.68, 0.655) if law == "hertz_mindlin" else (0.76, 0.72)
+    series_text, text = _scene(law, high, rate=2e-4), _scene(law, low, rate=2e-4)
+    series = tmp_path / "series"
+    summary = compress_job(
+        {
+            "dir": str(series),
+            "scene_toml": series_text.replace("max_steps = 3000", "max_steps = 0"),
+            "source": "series",
+            "base_dir": ".",
+            "path_phi_min": 0.3,
+            "pressure_scale_Pa": 1.0,
+            "series": "s",
+        }
+    )
+    assert len(summary["path_states"]) >= 2
+    branch = tmp_path / "branch.h5"
+    row = packing_job(
+        {
+            "file": str(branch),
+            "scene_toml": text,
+            "series_scene_toml": series_text,
+            "source": "branch",
+            "base_dir": ".",
+            "series_dir": str(series),
+            "path_states": summary["path_states"],
+            "series": "s",
+            "role": "target",
+        }
+    )
+    independent = tmp_path / "independent.h5"
+    run = Run.start(parse_scene(text))
+    run.execute(writer=lambda r: io.write_run(independent, r), progress=False)
+    assert row["target_phi"] == low and row["phi"] == pytest.approx(low, rel=1e-12)
+    names = [
+        "position",
+        "state/velocity",
+        "state/force",
+        "timeseries/pressure_Pa",
+        "timeseries/step",
+        "contacts/normal_force",
+    ]
+    if law == "hertz_mindlin":
+        names += ["state/spring", "state/angular_velocity", "state/torque"]
+    with h5py.File(branch) as a, h5py.File(independent) as b:
+        assert a.attrs["scene_toml"] == b.attrs["scene_toml"]
+        for name in names:
+            np.testing.assert_array_equal(a[name][...], b[name][...], err_msg=name)
+
+
+def test_bracket_takes_the_highest_unjammed_below_the_lowest_jammed():
+    rows = [
+        {"phi": 0.60, "verdict": "unjammed"},
+        {"phi": 0.62, "verdict": "undecided"},
+        {"phi": 0.63, "verdict": "jammed"},
+        {"phi": 0.64, "verdict": "unjammed"},  # above a jammed one: not in the bracket
+        {"phi": 0.65, "verdict": "jammed"},
+    ]
+    assert bracket(rows) == (0.60, 0.63)
+    assert np.isnan(bracket(rows[:1])[1])
+
+
+STUDY = """
+[study]
+name = "tiny"
+phi_resolution = 4e-3
+path_phi_min = 0.45
+scan_step = 0.02
+[study.ladder]
+delta_phi_min = 2e-3
+delta_phi_max = 0.03
+count = 2
+[[series]]
+name = "em"
+scene = "scene.toml"
+laws = ["emulsion"]
+compression_rates_diameter_per_step = [1e-3]
+seeds = [3]
+phi_max = 0.72
+"""
+
+
+def _tiny_study(tmp_path):
+    text = scene_text(
+        "emulsion",
+        count=100,
+        target_phi=0.72,
+        rate=1e-3,
+        max_steps=16000,
+        window=3000,
+        tolerance=2e-3,
+        sample=250,
+        checkpoint=1000,
+        seed=3,
+    )
+    (tmp_path / "scene.toml").write_text(text)
+    (tmp_path / "study.toml").write_text(STUDY)
+    return tmp_path / "study.toml"
+
+
+def test_study_locates_phi_c_and_lists_every_packing(tmp_path):
+    """An auto series brackets phi_c between an unjammed and a jammed packing to the
+    resolution asked (or says why not), and the index has one row per run file."""
+    study = load_study(_tiny_study(tmp_path))
+    result = run_study(study, tmp_path / "out", workers=1, progress=False)
+    index, series = result["index"], result["series"].iloc[0]
+    files = sorted((tmp_path / "out" / study.series[0].key).glob("phi_*.h5"))
+    assert len(files) == len(index)
+    low, high = series["phi_c_bracket_low"], series["phi_c_bracket_high"]
+    assert low < high
+    assert high - low <= 4e-3 or "undecided" in series["note"]
+    assert (index.loc[index.role == "ladder", "verdict"] == "jammed").all()
+    jammed = index[index.verdict == "jammed"]
+    assert (jammed.pressure_Pa > 0).all()
+    unjammed = index[(index.verdict == "unjammed")]
+    assert (unjammed.phi <= low).all() or (unjammed.phi > high).any()
+    # every scene parameter is a column, and the rate is stated three ways
+    for column in (
+        "scene.integrator.damping",
+        "scene.particles.count",
+        "compression_rate_diameter_per_contact_time",
+        "compression_speed_m_per_s",
+    ):
+        assert column in index
+    on_disk = pd.read_csv(tmp_path / "out" / "index.csv")
+    assert len(on_disk) == len(index)
+    # analysis reproduces the row from the file alone
+    again = packing_row(files[0])
+    stored = index.set_index("run_file").loc[str(files[0])]
+    assert again["pressure_Pa"] == stored["pressure_Pa"] and again["verdict"] == stored["verdict"]
+
+
+def test_a_study_killed_with_sigkill_resumes_without_rerunning_finished_packings(tmp_path):
+    study_file = _tiny_study(tmp_path)
+    out = tmp_path / "out"
+    cmd = [
+        sys.executable,
+        "-m",
+        "dem.cli",
+        "study",
+        str(study_file),
+        "-o",
+        str(out),
+        "-q",
+        "--workers",
+        "1",
+    ]
+    victim = subprocess.Popen(
+        cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True
+    )
+    deadline = time.time() + 300
+    while time.time() < deadline and victim.poll() is None:
+        if out.joinpath("index.csv").exists() and len(pd.read_csv(out / "index.csv")) >= 3:
+            os.killpg(victim.pid, signal.SIGKILL)
+            break
+        time.sleep(0.2)
+    victim.wait()
+    assert victim.returncode == -signal.SIGKILL, "the study ended before it could be killed"
+    finished = {
+        p: p.stat().st_mtime_ns
+        for p in out.rglob("phi_*.h5")
+        if packing_row(p)["verdict"] != "running"
+    }
+    assert len(finished) >= 3
+    subprocess.run(cmd, check=True, capture_output=True)
+    for p, mtime in finished.items():
+        assert p.stat().st_mtime_ns == mtime, f"{p.name} was run again"
+    resumed = pd.read_csv(out / "index.csv").sort_values("target_phi").reset_index(drop=True)
+    whole = run_study(load_study(study_file), tmp_path / "whole", workers=1, progress=False)
+    whole = whole["index"].sort_values("target_phi").reset_index(drop=True)
+    assert list(resumed.target_phi) == list(whole.target_phi)
+    np.testing.assert_array_equal(resumed.pressure_Pa, whole.pressure_Pa)
+
+
+@pytest.mark.parametrize(
+    "edit, message",
+    [
+        (("phi_resolution = 4e-3", "phi_resolution = 0.5"), r"\[study\] phi_resolution = 0.5"),
+        (('scene = "scene.toml"', 'scene = "nope.toml"'), r"scene = 'nope.toml': not found"),
+        (('laws = ["emulsion"]', "friction = [0.3]"), "droplets are frictionless"),
+        (("seeds = [3]", "seeds = [-1]"), r"seeds = \[-1\]: each must be an integer"),
+        (("phi_max = 0.72", "targets = [0.99]"), "targets"),
+    ],
+)
+def test_bad_study_files_name_the_field_and_range(tmp_path, edit, message):
+    path = _tiny_study(tmp_path)
+    with pytest.raises(Exception, match=message):
+        parse_study(STUDY.replace(*edit), source=str(path), base_dir=tmp_path)
