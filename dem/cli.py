@@ -275,6 +275,17 @@ def cmd_study(args):
     return 0
 
 
+def cmd_analyze(args):
+    from .analysis.report import analyze
+
+    try:
+        path = analyze(args.study_dir, args.output)
+    except ValueError as err:
+        raise UsageError(str(err)) from None
+    print(path)
+    return 0
+
+
 def cmd_plot(args):
     from .io import PackingFileError
     from .plot import plot_run
@@ -349,6 +360,11 @@ def main(argv=None):
     p.add_argument("--workers", type=int, help="worker processes (default: all cores)")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_study)
+
+    p = sub.add_parser("analyze", help="fits, Table I, micromechanics, figures and report")
+    p.add_argument("study_dir", help="a study directory written by dem study")
+    p.add_argument("-o", "--output", help="where the report goes (default: DIR/analysis)")
+    p.set_defaults(func=cmd_analyze)
 
     p = sub.add_parser("plot", help="plot a run's time series (pressure, Z, phi, kinetic energy)")
     p.add_argument("run", help="run file (HDF5) written by dem run")

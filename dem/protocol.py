@@ -466,7 +466,11 @@ def summarize(position, radius, box_length, law, spring_pairs=None, spring=None)
     """The standard measurements of one packing, as a JSON-ready dict (SI units)."""
     net = measure.contact_network(position, radius, box_length, law, spring_pairs, spring)
     z, floaters = measure.coordination_number(net)
-    z_rattler_free, rattlers = measure.rattler_free_coordination_number(net)
+    # a rattler cannot balance the forces on it: frictionless, fewer than d + 1 = 4 contacts
+    # (the rule under which Z_c = 6); with friction two opposed contacts can balance, so
+    # fewer than 2 (removing all below 4 would dismantle a packing near its Z_c = 4)
+    min_contacts = 2 if law.frictional else 4
+    z_rattler_free, rattlers = measure.rattler_free_coordination_number(net, min_contacts)
     stress = measure.stress_tensor(net, box_length)
     out = {
         "n_particles": int(len(radius)),
@@ -479,6 +483,7 @@ def summarize(position, radius, box_length, law, spring_pairs=None, spring=None)
         "n_floaters": floaters,
         "coordination_number_rattlers_removed": z_rattler_free,
         "n_rattlers": rattlers,
+        "rattler_min_contacts": min_contacts,
         "participation_number": measure.participation_number(net),
         "mean_normal_force_N": float(np.mean(net.normal_force)) if net.n_contacts else 0.0,
         "max_overlap_fraction": float(

@@ -91,6 +91,7 @@ def packing_row(path) -> dict:
         "n_contacts": summary["n_contacts"],
         "n_floaters": summary["n_floaters"],
         "n_rattlers": summary["n_rattlers"],
+        "rattler_min_contacts": summary.get("rattler_min_contacts", 4),
         "participation_number": summary["participation_number"],
         "fraction_plastic_contacts": summary.get("fraction_plastic_contacts", math.nan),
         "unbalanced_force_ratio": last["unbalanced_force_ratio"],

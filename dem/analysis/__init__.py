@@ -1,0 +1,1 @@
+"""Analysis of run files: fits, micromechanics, figures, report."""
