@@ -128,8 +128,8 @@ def _fits(jammed, res, confidence) -> dict:
     if math.isfinite(low) and p_fit.threshold_interval[1] < low:
         res["flags"].append(
             f"fitted phi_c = {p_fit.threshold:.5f} (interval up to "
-            f"{p_fit.threshold_interval[1]:.5f}) lies below phi = {low:.5f}, a packing that unjams: the power law does not hold"
-            " down to phi_c (a frictional jump in stress?)"
+            f"{p_fit.threshold_interval[1]:.5f}) lies below phi = {low:.5f}, a packing that "
+            "unjams: the power law does not hold down to phi_c (a frictional jump in stress?)"
         )
     if math.isfinite(high) and p_fit.threshold_interval[0] > high:
         res["flags"].append(

@@ -304,7 +304,8 @@ def _report(study_dir, frame, results, table, figs) -> str:
         lines.append("")
         lines.append(
             f"- N = {r['n_particles']}, seeds {r['seeds']}; rate "
-            f"{r['compression_rate_diameter_per_step']:.3g} D/step = {r['compression_rate_diameter_per_contact_time']:.3g} D per contact time "
+            f"{r['compression_rate_diameter_per_step']:.3g} D/step = "
+            f"{r['compression_rate_diameter_per_contact_time']:.3g} D per contact time "
             f"= {r['compression_speed_m_per_s']:.3g} m/s of the box side (the paper's mapping "
             f"would call it {_fmt(r['paper_rate_m_per_s'], 3)} m/s)."
         )
@@ -390,7 +391,8 @@ def _comparison(results, figs) -> list[str]:
         overlap = max(iv[0] for iv in ivs) <= min(iv[1] for iv in ivs)
         lines.append(
             "- Emulsion phi_c at different rates: intervals "
-            f"{'overlap' if overlap else 'do NOT overlap'} (the paper: phi_c = 0.645 independent of rate)."
+            f"{'overlap' if overlap else 'do NOT overlap'} "
+            "(the paper: phi_c = 0.645 independent of rate)."
         )
     for r in granular:
         value, (lo, hi) = phi_c(r)
