@@ -17,8 +17,6 @@ from . import __version__
 
 DATA = Path(__file__).parent / "data"
 PRESETS = DATA / "studies"
-DEMO_SCENES = ("emulsion_small.toml", "granular_small.toml")
-DEMO_STACK = "small_b078_seed3.h5"  # synthetic confocal stack with the paper's planted law
 
 
 class UsageError(ValueError):
@@ -189,60 +187,33 @@ def _sweep(args):
     return 0
 
 
-def _demo_law(out, quiet):
-    """Fit the bundled synthetic confocal stack; the law file's path, or None without one."""
-    stack = Path(__file__).resolve().parents[1] / "fixtures" / "stacks" / DEMO_STACK
-    try:
-        from emulsion_fit.cli import main as emulsion_fit
-    except ImportError:
-        return None
-    if not stack.exists():
-        print(f"[demo] {stack} not found: the emulsion runs with the paper's law", file=sys.stderr)
-        return None
-    law = out / "law_from_stack.json"
-    print(f"[demo] emulsion-fit fit {stack.name}: planted A_cal = 2.67 A_mea^0.78", file=sys.stderr)
-    argv = ["fit", str(stack), "-o", str(law)] + (["--no-progress"] if quiet else [])
-    if emulsion_fit(argv) != 0:
-        raise UsageError(f"emulsion-fit could not fit {stack}")
-    return law
-
-
 def cmd_demo(args):
-    from . import io
-    from .protocol import Run
-    from .scene import load_scene, parse_scene
+    """The README's main job: the quick preset (law fitted from the bundled stack, emulsion
+    and granular series), then its analysis and report."""
+    from .analysis.report import analyze
+    from .study.runner import run_study
+    from .study.studyfile import load_study
 
     out = Path(args.output_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    fitted = _demo_law(out, args.quiet)
-    rows = []
-    for name in DEMO_SCENES:
-        scene = load_scene(DATA / name)
-        if fitted is not None and scene.contact.law == "emulsion":
-            text = scene.text.replace(
-                f'law_file = "{scene.contact.law_file}"', f'law_file = "{fitted.resolve()}"'
-            )
-            scene = parse_scene(text, source=f"{DATA / name} with the fitted law")
-        run = Run.start(scene)
-        path = out / name.replace(".toml", ".h5")
-        print(
-            f"[demo] {name}: {scene.particles.count} particles, law {run.law.name}"
-            + (f" (n = {run.law.exponent:.3f})" if run.law.name == "emulsion" else ""),
-            file=sys.stderr,
-        )
-        status = run.execute(writer=lambda r, p=path: io.write_run(p, r), progress=not args.quiet)
-        s = run.summary()
-        rows.append((name, status, s))
+    study = load_study(PRESETS / "quick.toml")
     print(
-        f"{'scene':24s} {'status':12s} {'phi':>7s} {'pressure (Pa)':>14s} {'Z':>6s} "
-        f"{'floaters':>8s} {'Gamma':>6s}"
+        f"[demo] dem {__version__}: preset quick ({len(study.series)} series; law fitted from "
+        f"{Path(study.stack).name}) -> {out}/",
+        file=sys.stderr,
     )
-    for name, status, s in rows:
+    result = run_study(study, out, progress=not args.quiet)
+    report = analyze(out)
+    import pandas as pd
+
+    table = pd.read_csv(report.parent / "table1.csv")
+    print(f"{'series':40s} {'phi_c bracket':>22s} {'phi_c fit':>9s} {'alpha':>6s} {'Z_c':>6s}")
+    for _, t in table.iterrows():
+        bracket = f"[{t.phi_c_bracket_low:.4f}, {t.phi_c_bracket_high:.4f}]"
         print(
-            f"{name:24s} {status:12s} {s['phi']:7.4f} {s['pressure_Pa']:14.4g} "
-            f"{s['coordination_number']:6.2f} {s['n_floaters']:8d} {s['participation_number']:6.3f}"
+            f"{t.ours:40s} {bracket:>22s} {t.phi_c_fit:9.4f} {t.alpha:6.2f} "
+            f"{t.Z_c_rattlers_removed:6.2f}"
         )
-    print(f"outputs in {out}/")
+    print(f"{len(result['index'])} packings in {result['wall_s']:.0f} s; report: {report}")
     return 0
 
 
@@ -371,7 +342,7 @@ def main(argv=None):
     p.add_argument("-o", "--output", help="PNG file (default: beside the run file)")
     p.set_defaults(func=cmd_plot)
 
-    p = sub.add_parser("demo", help="run the bundled small emulsion and granular scenes")
+    p = sub.add_parser("demo", help="the quick preset end to end: law, series, report")
     p.add_argument("--output-dir", default="jamming-demo", help="where the run files go")
     p.add_argument("-q", "--quiet", action="store_true")
     p.set_defaults(func=cmd_demo)

@@ -30,6 +30,10 @@ GROUP_COLUMNS = [
     "scene.contact.law_file",
 ]
 MIN_FIT_POINTS = 4
+# the free threshold of a fit is searched this far below the smallest x fitted; an interval
+# that reaches the edge is reported open (the data do not bound it)
+PHI_C_SEARCH = 0.1
+Z_C_SEARCH = 3.0
 
 
 def load_index(study_dir) -> pd.DataFrame:
@@ -118,7 +122,10 @@ def _fits(jammed, res, confidence) -> dict:
     phi = jammed.phi.to_numpy()
     try:
         p_fit = fits.threshold_power_law_fit(
-            phi, jammed.pressure_Pa.to_numpy(), confidence=confidence
+            phi,
+            jammed.pressure_Pa.to_numpy(),
+            confidence=confidence,
+            lowest_threshold=phi.min() - PHI_C_SEARCH,
         )
     except ValueError as err:
         res["flags"].append(f"pressure fit failed: {err}")
@@ -154,10 +161,12 @@ def _fits(jammed, res, confidence) -> dict:
             res["flags"].append(f"{column} fit failed: {err}")
     if math.isinf(res["friction"]):
         try:
+            z = jammed.coordination_number_rattlers_removed.to_numpy()
             out["stress_coordination_fit"] = fits.threshold_power_law_fit(
-                jammed.coordination_number_rattlers_removed.to_numpy(),
+                z,
                 jammed.pressure_Pa.to_numpy(),
                 confidence=confidence,
+                lowest_threshold=z.min() - Z_C_SEARCH,
             ).as_dict()
         except ValueError as err:
             res["flags"].append(f"sigma ~ (Z - Z_c)^x fit failed: {err}")

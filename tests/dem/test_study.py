@@ -254,3 +254,50 @@ def test_bad_study_files_name_the_field_and_range(tmp_path, edit, message):
     path = _tiny_study(tmp_path)
     with pytest.raises(Exception, match=message):
         parse_study(STUDY.replace(*edit), source=str(path), base_dir=tmp_path)
+
+
+@pytest.mark.parametrize(
+    "pressure, unbalanced, spin, verdict",
+    [
+        (lambda s: 50.0 + 0.0 * s, 1e-4, 0.0, "jammed"),  # flat, balanced
+        (lambda s: 0.0 * s, np.nan, 0.0, "unjammed"),  # decayed to nothing
+        (lambda s: 50.0 * np.exp(-s / 2e5), 1e-4, 0.0, "undecided"),  # still drifting
+        (lambda s: 50.0 + 0.0 * s, 0.2, 0.0, "undecided"),  # flat but out of balance
+        (lambda s: 50.0 + 0.0 * s, 1e-4, 5e-2, "undecided"),  # balanced, spins still ringing
+    ],
+)
+def test_classifier_on_series_built_to_be_jammed_unjammed_and_drifting(
+    pressure, unbalanced, spin, verdict
+):
+    """The verdict reads the trend of the pressure, the force and torque balance and the
+    spin energy; a budget that runs out leaves the state undecided, never jammed."""
+    from dem.protocol import relaxation_verdict
+    from dem.study.index import verdict_of
+
+    steps = np.arange(0, 20001, 500)
+    status, _ = relaxation_verdict(
+        steps, pressure(steps), 10000, 1e-3, 1e-6, unbalanced, 1e-2, spin, 1e-3
+    )
+    assert verdict_of(status or "budget_exhausted") == verdict
+
+
+def test_analysis_of_a_stored_study_reproduces_its_stored_tables(tmp_path):
+    """`dem analyze` is pure post-processing: on the run files of a stored study it gives
+    the stored Table I and fits again (fixtures/studies/tiny_emulsion)."""
+    import json
+    from pathlib import Path
+
+    from dem.analysis.report import analyze
+
+    stored = Path(__file__).resolve().parents[2] / "fixtures" / "studies" / "tiny_emulsion"
+    report = analyze(stored, tmp_path)
+    assert "Table I" in report.read_text()
+    ours = pd.read_csv(tmp_path / "table1.csv")
+    expected = pd.read_csv(stored / "expected" / "table1.csv")
+    pd.testing.assert_frame_equal(ours, expected)
+    fits = json.loads((tmp_path / "fits.json").read_text())
+    expected = json.loads((stored / "expected" / "fits.json").read_text())
+    assert fits == expected
+    assert fits[0]["undecided"], "the fixture has undecided states: they must be listed"
+    for u in fits[0]["undecided"]:
+        assert f"{u['phi']:.6f}" in report.read_text()
