@@ -165,7 +165,7 @@ def relaxation_verdict(
     zero_pressure,
     unbalanced=math.nan,
     unbalanced_tolerance=math.inf,
-    rotational_energy_fraction=math.nan,
+    rotational_energy_change=math.nan,
     rotational_energy_tolerance=math.inf,
 ):
     """Is the relaxation over? Returns ``(verdict, drift)``.
@@ -174,12 +174,16 @@ def relaxation_verdict(
     ``zero_pressure`` over the whole last window (the packing is below jamming),
     ``"steady"`` when the linear trend of the pressure over the window changes it by less
     than ``tolerance`` of its mean, the last unbalanced ratio (force, and for frictional
-    packings torque) is below ``unbalanced_tolerance`` and the rotational kinetic energy is
-    below ``rotational_energy_tolerance`` of the elastic energy, else ``None``. ``drift`` is
+    packings torque) is below ``unbalanced_tolerance`` and the rotational kinetic energy
+    changed over the window by less than ``rotational_energy_tolerance`` of the elastic
+    energy (``rotational_energy_change``: its range over the window over the mean elastic
+    energy), else ``None``. ``drift`` is
     that relative change over one window (nan until the samples span a window). Judging the
     trend, not two end points, keeps slowly creeping packings near phi_c from passing as
-    steady (pitfalls); the rotational check keeps a frictional packing whose spins are still
-    ringing (the damping acts on translations only) from passing as static.
+    steady (pitfalls); the rotational check keeps a frictional packing whose spins still
+    trade energy with its springs (the damping acts on translations only) from passing as
+    static. The change, not the level, is judged: a floater, or a particle turning about the
+    normal of its only contact, spins freely for ever and does no work on the packing.
     """
     step = np.asarray(step, float)
     pressure = np.asarray(pressure, float)
@@ -193,10 +197,20 @@ def relaxation_verdict(
         return "zero_pressure", 0.0
     slope = np.polyfit(s - s[0], p, 1)[0]
     drift = abs(slope) * window_steps / abs(np.mean(p))
-    spinning = rotational_energy_fraction >= rotational_energy_tolerance
+    spinning = rotational_energy_change >= rotational_energy_tolerance
     if drift < tolerance and not (unbalanced >= unbalanced_tolerance) and not spinning:
         return "steady", drift
     return None, drift
+
+
+def rotational_energy_change(rotational, elastic) -> float:
+    """Range of the rotational kinetic energy over a window, over the mean elastic energy
+    (J / J); 0 for an empty window or a packing without elastic energy."""
+    rotational = np.asarray(rotational, float)
+    mean_elastic = float(np.mean(elastic)) if len(elastic) else 0.0
+    if rotational.size == 0 or mean_elastic <= 0:
+        return 0.0
+    return float(np.ptp(rotational)) / mean_elastic
 
 
 class Run:
@@ -414,13 +428,17 @@ class Run:
         ts, rx = self.timeseries, self.scene.protocol.relaxation
         stage = np.asarray(ts["stage"])
         relax = stage == 1
-        unbalanced = rotational = math.nan
+        unbalanced = math.nan
         if ts["step"]:
             unbalanced = max(ts["unbalanced_force_ratio"][-1], ts["unbalanced_torque_ratio"][-1])
-            elastic = ts["elastic_energy_J"][-1]
-            rotational = ts["rotational_kinetic_energy_J"][-1] / elastic if elastic > 0 else 0.0
+        steps = np.asarray(ts["step"])[relax]
+        inside = steps >= (steps[-1] - rx.window_steps if steps.size else 0)
+        rotational = rotational_energy_change(
+            np.asarray(ts["rotational_kinetic_energy_J"])[relax][inside],
+            np.asarray(ts["elastic_energy_J"])[relax][inside],
+        )
         return relaxation_verdict(
-            np.asarray(ts["step"])[relax],
+            steps,
             np.asarray(ts["pressure_Pa"])[relax],
             rx.window_steps,
             rx.pressure_tolerance,

@@ -13,6 +13,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
+from ..protocol import rotational_energy_change
 from ..scene import PAPER_DIAMETERS_PER_STEP_PER_M_PER_S
 
 # A relaxation ends steady (the pressure trend and the unbalanced force and torque under
@@ -62,6 +63,10 @@ def packing_row(path) -> dict:
                 "elastic_energy_J",
             )
         }
+        window = steps >= steps[-1] - scene["protocol"]["relaxation"]["window_steps"]
+        window &= stage == 1
+        rotational = ts["rotational_kinetic_energy_J"][...]
+        elastic = ts["elastic_energy_J"][...]
         time_step = float(a["time_step_s"])
         fraction = time_step / float(a["contact_time_s"])
         drift = float(a["relaxation_drift"])
@@ -99,6 +104,9 @@ def packing_row(path) -> dict:
         "rotational_energy_fraction": last["rotational_kinetic_energy_J"] / last["elastic_energy_J"]
         if last["elastic_energy_J"] > 0
         else 0.0,
+        "rotational_energy_change": rotational_energy_change(
+            rotational[window], elastic[window]
+        ),
         "compression_rate_diameter_per_step": rate,
         "compression_rate_diameter_per_contact_time": rate / fraction,
         "compression_speed_m_per_s": rate * diameter / time_step,

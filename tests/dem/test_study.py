@@ -263,7 +263,7 @@ def test_bad_study_files_name_the_field_and_range(tmp_path, edit, message):
         (lambda s: 0.0 * s, np.nan, 0.0, "unjammed"),  # decayed to nothing
         (lambda s: 50.0 * np.exp(-s / 2e5), 1e-4, 0.0, "undecided"),  # still drifting
         (lambda s: 50.0 + 0.0 * s, 0.2, 0.0, "undecided"),  # flat but out of balance
-        (lambda s: 50.0 + 0.0 * s, 1e-4, 5e-2, "undecided"),  # balanced, spins still ringing
+        (lambda s: 50.0 + 0.0 * s, 1e-4, 5e-2, "undecided"),  # balanced, spins trading energy
     ],
 )
 def test_classifier_on_series_built_to_be_jammed_unjammed_and_drifting(
@@ -301,3 +301,13 @@ def test_analysis_of_a_stored_study_reproduces_its_stored_tables(tmp_path):
     assert fits[0]["undecided"], "the fixture has undecided states: they must be listed"
     for u in fits[0]["undecided"]:
         assert f"{u['phi']:.6f}" in report.read_text()
+
+
+def test_free_spin_is_not_relaxation_but_spin_that_trades_energy_is():
+    """A floater spinning at constant energy does no work: only the change of the spin
+    energy over the window, relative to the elastic energy, holds a verdict back."""
+    from dem.protocol import rotational_energy_change
+
+    assert rotational_energy_change([5.0, 5.0, 5.0], [100.0, 100.0, 100.0]) == 0.0
+    assert rotational_energy_change([5.0, 3.0, 1.0], [100.0, 100.0, 100.0]) == pytest.approx(0.04)
+    assert rotational_energy_change([], []) == 0.0
