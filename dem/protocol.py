@@ -177,12 +177,11 @@ def relaxation_verdict(
     packings torque) is below ``unbalanced_tolerance`` and the rotational kinetic energy
     changed over the window by less than ``rotational_energy_tolerance`` of the elastic
     energy (``rotational_energy_change``: its range over the window over the mean elastic
-    energy), else ``None``. ``drift`` is
-    that relative change over one window (nan until the samples span a window). Judging the
-    trend, not two end points, keeps slowly creeping packings near phi_c from passing as
-    steady (pitfalls); the rotational check keeps a frictional packing whose spins still
-    trade energy with its springs (the damping acts on translations only) from passing as
-    static. The change, not the level, is judged: a floater, or a particle turning about the
+    energy), else ``None``. ``drift`` is that relative change over one window (nan until
+    the samples span a window). Judging the trend, not two end points, keeps slowly creeping
+    packings near phi_c from passing as steady (pitfalls); the rotational check keeps a
+    frictional packing whose spins still trade energy with its springs (the damping acts on
+    translations only) from passing as static. The change, not the level, is judged: a floater, or a particle turning about the
     normal of its only contact, spins freely for ever and does no work on the packing.
     """
     step = np.asarray(step, float)

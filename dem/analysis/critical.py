@@ -61,7 +61,11 @@ def _label(row) -> str:
         name = "emulsion (fitted law)" if "law_fitted" in source else "emulsion"
     else:
         name = row["law"]
-    return f"{name}, {row['compression_rate_diameter_per_step']:.3g} D/step"
+    label = f"{name}, {row['compression_rate_diameter_per_step']:.3g} D/step"
+    gas = row.get("scene.protocol.gas_compression_rate_diameter_per_step")
+    if isinstance(gas, float) and math.isfinite(gas):
+        label += f" (gas at {gas:.3g} to phi {row['scene.protocol.gas_phi']:g})"
+    return label
 
 
 def _interval(fit, name):

@@ -230,6 +230,17 @@ def _report(study_dir, frame, results, table, figs) -> str:
         "(pure post-processing: `dem analyze` reruns give the same report). Reference: "
         "Zhang & Makse, PRE 72, 011301 (2005), Sec. IV and Table I.",
         "",
+    ]
+    info_path = Path(study_dir) / "study_info.json"
+    if info_path.exists():
+        info = json.loads(info_path.read_text())
+        lines += [
+            f"Run by dem {info['version']} on {info['cpu']} with {info['workers']} workers x "
+            f"{info['threads_per_worker']} threads; the last `dem study` invocation took "
+            f"{info['wall_s_this_invocation']:.0f} s (finished {info['finished']}).",
+            "",
+        ]
+    lines += [
         "## The protocol, held fixed within the study",
         "",
         f"- Random gas at phi = {first['scene.protocol.initial_phi']:g} in a periodic cube, "

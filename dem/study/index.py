@@ -104,9 +104,7 @@ def packing_row(path) -> dict:
         "rotational_energy_fraction": last["rotational_kinetic_energy_J"] / last["elastic_energy_J"]
         if last["elastic_energy_J"] > 0
         else 0.0,
-        "rotational_energy_change": rotational_energy_change(
-            rotational[window], elastic[window]
-        ),
+        "rotational_energy_change": rotational_energy_change(rotational[window], elastic[window]),
         "compression_rate_diameter_per_step": rate,
         "compression_rate_diameter_per_contact_time": rate / fraction,
         "compression_speed_m_per_s": rate * diameter / time_step,

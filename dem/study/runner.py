@@ -27,6 +27,8 @@ each with ``cores // workers`` threads; the chunking of the force sums is the sc
 
 from __future__ import annotations
 
+import datetime as _dt
+import json
 import math
 import multiprocessing
 import os
@@ -41,6 +43,7 @@ import numpy as np
 import pandas as pd
 from tqdm import tqdm
 
+from .. import __version__
 from .index import packing_row, verdict_of
 from .studyfile import Series, Study
 
@@ -86,7 +89,10 @@ def compress_job(spec: dict) -> dict:
             s = r.state
             if s.stage == "compress" and s.step % r.scene.run.checkpoint_interval_steps == 0:
                 if r.timeseries["phi"][-1] >= path_phi_min:
-                    shutil.copyfile(target, out / "path" / f"step_{s.step:012d}.h5")
+                    # copied under a temporary name: a kill mid-copy leaves no torn state
+                    state = out / "path" / f"step_{s.step:012d}.h5"
+                    shutil.copyfile(target, state.with_suffix(".tmp"))
+                    os.replace(state.with_suffix(".tmp"), state)
 
         run.execute(writer=writer, progress=False)
         run.status = "compressed"
@@ -334,6 +340,8 @@ def run_study(study: Study, out, workers=0, progress=True) -> dict:
     rows = []
     bar = tqdm(total=0, unit="run", disable=not progress, dynamic_ncols=True, desc=study.name)
 
+    order = {d: k for k, d in enumerate(drivers)}
+
     def advance(driver, results):
         try:
             batch = gens[driver].send(results) if results is not None else next(gens[driver])
@@ -341,6 +349,8 @@ def run_study(study: Study, out, workers=0, progress=True) -> dict:
             return
         waiting[driver] = [None] * len(batch)
         queue.extend((driver, k, job) for k, job in enumerate(batch))
+        # the earliest series first, so that an interrupted study leaves whole series
+        queue.sort(key=lambda item: order[item[0]])
         bar.total += len(batch)
         bar.refresh()
 
@@ -373,7 +383,32 @@ def run_study(study: Study, out, workers=0, progress=True) -> dict:
     series = pd.DataFrame([d.summary() for d in drivers])
     _write_csv(index, out / "index.csv")
     _write_csv(series, out / "series.csv")
-    return {"index": index, "series": series, "wall_s": time.time() - t0}
+    wall = time.time() - t0
+    info = {
+        "study": study.name,
+        "study_file": study.source,
+        "version": __version__,
+        "finished": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+        "wall_s_this_invocation": wall,
+        "workers": workers,
+        "threads_per_worker": max(1, cores // workers),
+        "cpu": _cpu_model(),
+        "law_file": str(law_file) if law_file else None,
+    }
+    (out / "study_info.json").write_text(json.dumps(info, indent=1))
+    return {"index": index, "series": series, "wall_s": wall}
+
+
+def _cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    import platform
+
+    return platform.processor() or "unknown"
 
 
 __all__ = ["run_study", "packing_job", "compress_job", "bracket", "verdict_of"]

@@ -142,11 +142,14 @@ def parse_study(text, source="<study>", base_dir=".") -> Study:
         raise SceneError(f"{source}: [[series]]: at least one series table is required")
     series, keys = [], set()
     for k, block in enumerate(blocks):
-        for s in _expand(block, k, source, base_dir, stack_path):
+        for rank, s in _expand(block, k, source, base_dir, stack_path):
             if s.key in keys:
                 raise SceneError(f"{source}: [[series]] {s.key}: listed twice")
             keys.add(s.key)
-            series.append(s)
+            series.append((rank, s))
+    # seed-major order (the runner starts series in this order): a study cut short has
+    # every law and rate of its first seed before any of the second
+    series = [s for _, s in sorted(series, key=lambda item: item[0])]
     return Study(
         name, source, text, resolution, path_phi_min, scan_step, ladder, stack_path, tuple(series)
     )
@@ -225,6 +228,7 @@ def _expand(block, k, source, base_dir, stack):
 
     out = []
     for (law, mu), rate, seed in itertools.product(variants, rates, seeds):
+        rank = seeds.index(seed)
         data = _deep_copy(scene_data)
         contact = data.setdefault("contact", {})
         contact["law"] = law
@@ -254,5 +258,5 @@ def _expand(block, k, source, base_dir, stack):
                 s.scene_at()
             except SceneError as err:
                 raise SceneError(f"{source}: [[series]] {key}: {err}") from None
-        out.append(s)
+        out.append((rank, s))
     return out

@@ -311,3 +311,15 @@ def test_free_spin_is_not_relaxation_but_spin_that_trades_energy_is():
     assert rotational_energy_change([5.0, 5.0, 5.0], [100.0, 100.0, 100.0]) == 0.0
     assert rotational_energy_change([5.0, 3.0, 1.0], [100.0, 100.0, 100.0]) == pytest.approx(0.04)
     assert rotational_energy_change([], []) == 0.0
+
+
+def test_dem_study_and_analyze_refuse_bad_input_with_one_line_and_status_2(tmp_path, capsys):
+    from dem.cli import main
+
+    path = _tiny_study(tmp_path)
+    path.write_text(STUDY.replace("scan_step = 0.02", "scan_step = -1"))
+    assert main(["study", str(path), "-o", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "[study] scan_step = -1" in err
+    assert main(["analyze", str(tmp_path / "empty")]) == 2
+    assert "no run files" in capsys.readouterr().err
