@@ -181,8 +181,9 @@ def relaxation_verdict(
     the samples span a window). Judging the trend, not two end points, keeps slowly creeping
     packings near phi_c from passing as steady (pitfalls); the rotational check keeps a
     frictional packing whose spins still trade energy with its springs (the damping acts on
-    translations only) from passing as static. The change, not the level, is judged: a floater, or a particle turning about the
-    normal of its only contact, spins freely for ever and does no work on the packing.
+    translations only) from passing as static. The change, not the level, is judged: a
+    floater, or a particle turning about the normal of its only contact, spins freely for
+    ever and does no work on the packing.
     """
     step = np.asarray(step, float)
     pressure = np.asarray(pressure, float)
