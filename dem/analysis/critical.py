@@ -64,7 +64,7 @@ def _label(row) -> str:
     label = f"{name}, {row['compression_rate_diameter_per_step']:.3g} D/step"
     gas = row.get("scene.protocol.gas_compression_rate_diameter_per_step")
     if isinstance(gas, float) and math.isfinite(gas):
-        label += f" (gas at {gas:.3g} to phi {row['scene.protocol.gas_phi']:g})"
+        label += " + fast gas"  # the schedule itself is stated in the report's protocol
     return label
 
 

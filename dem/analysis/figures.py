@@ -28,7 +28,21 @@ def _figure(ncols=1, nrows=1, size=(6.0, 4.2)):
 
 
 def _save(fig, path):
+    import math
+
+    from matplotlib.ticker import NullFormatter
+
     path = Path(path)
+    for ax in fig.axes:
+        # matplotlib labels minor ticks on log axes up to about two decades, where they
+        # overprint each other: keep them only under one decade, where they are needed
+        for axis, scale, limits in (
+            (ax.xaxis, ax.get_xscale(), ax.get_xlim()),
+            (ax.yaxis, ax.get_yscale(), ax.get_ylim()),
+        ):
+            lo, hi = sorted(limits)
+            if scale == "log" and lo > 0 and math.log10(hi / lo) > 1.0:
+                axis.set_minor_formatter(NullFormatter())
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     return path
