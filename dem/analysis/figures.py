@@ -285,7 +285,7 @@ def plot_plasticity(entries, path):
     Parameters
     ----------
     entries : list of dict
-        Each with ``plasticity_index`` (``x``, ``p``, ``fraction_at_one``; None for
+        Each with ``plasticity_index`` (``x``, ``p``, ``fraction_near_one``; None for
         frictionless or mu = inf packings, which are skipped) and ``label`` or
         ``pressure_Pa``.
     path : str or pathlib.Path
@@ -300,9 +300,9 @@ def plot_plasticity(entries, path):
         d = entry.get("plasticity_index")
         if not d:
             continue
-        frac = d.get("fraction_at_one")
+        frac = d.get("fraction_near_one", d.get("fraction_at_one"))
         label = _label(entry) + (
-            f": {100 * frac:.0f} % at $\\Sigma$ = 1" if frac is not None else ""
+            f": {100 * frac:.0f} % at $\\Sigma \\geq$ 0.99" if frac is not None else ""
         )
         ax.plot(
             _array(d["x"]),

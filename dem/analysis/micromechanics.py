@@ -26,6 +26,7 @@ from ..packing import volume_fraction
 
 #: Contacts with Sigma above this sit on the Coulomb cone: the capped tangential force is
 #: mu F_n up to rounding, so Sigma = 1 only to ~1e-16.
+NEAR_PLASTIC = 0.99  # "at Sigma = 1" within 1 %: see plasticity_statistics
 PLASTIC_THRESHOLD = 1.0 - 1e-9
 
 #: g(r) is measured up to this many mean diameters (or L/2 if smaller): enough for the first
@@ -245,8 +246,16 @@ def plasticity_statistics(network: measure.ContactNetwork, friction, bins=20):
     -------
     dict or None
         ``x`` (bin centres), ``p`` (density in Sigma), ``fraction_at_one`` (fraction of
-        contacts on the Coulomb cone, Sigma > 1 - 1e-9) and ``n_contacts``. None for
-        frictionless packings, mu = inf, or no contacts.
+        contacts on the Coulomb cone, Sigma > 1 - 1e-9), ``fraction_near_one`` (Sigma >=
+        0.99) and ``n_contacts``. None for frictionless packings, mu = inf, or no contacts.
+
+    Notes
+    -----
+    A contact that slid during the compression sits on the cone only while it slides: the
+    constant-volume relaxation that follows changes F_n a little and leaves it just inside
+    (in quick-preset packings ~13 % of contacts have Sigma >= 0.99 but < 1 % Sigma = 1 to
+    round-off). The paper's P(Sigma = 1) is read off a histogram bin, so the report uses
+    ``fraction_near_one``; both are given.
     """
     sigma = measure.plasticity_index(network, friction)
     if sigma.size == 0:
@@ -258,6 +267,7 @@ def plasticity_statistics(network: measure.ContactNetwork, friction, bins=20):
         "x": 0.5 * (edges[1:] + edges[:-1]),
         "p": p,
         "fraction_at_one": float(np.mean(sigma > PLASTIC_THRESHOLD)),
+        "fraction_near_one": float(np.mean(sigma >= NEAR_PLASTIC)),
         "n_contacts": int(sigma.size),
     }
 

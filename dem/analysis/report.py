@@ -198,7 +198,8 @@ def _figures(frame, results, out) -> dict:
             entries.append(dict(m, label=f"{r['label']}, P = {m['pressure_Pa']:.3g} Pa"))
         figs["plasticity"] = figures.plot_plasticity(entries, out / "fig5_plasticity_index.png")
         figs["_plasticity_entries"] = [
-            (e["label"], (e.get("plasticity_index") or {}).get("fraction_at_one")) for e in entries
+            (e["label"], (e.get("plasticity_index") or {}).get("fraction_near_one"))
+            for e in entries
         ]
     rough = [(r, e) for r, e in series if r["law"] == "hertz_mindlin" and math.isinf(r["friction"])]
     if rough:
@@ -447,7 +448,7 @@ def _comparison(results, figs) -> list[str]:
         )
     for label, fraction in figs.get("_plasticity_entries", []):
         lines.append(
-            f"- Fraction of contacts at Sigma = 1, {label}: "
+            f"- Fraction of contacts at Sigma >= 0.99, {label}: "
             f"{_fmt(100 * fraction if fraction is not None else None, 3)} %"
         )
     return lines
