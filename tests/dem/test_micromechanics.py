@@ -77,11 +77,13 @@ def test_plasticity_fraction_on_a_known_network():
     ft[:, 1] = ft_magnitude
     d = plasticity_statistics(network(chain(4), fn, ft), FRICTION, bins=10)
     assert d["fraction_at_one"] == pytest.approx(0.5)
+    assert d["fraction_near_one"] == pytest.approx(0.5)
     # a contact left just inside the cone by the relaxation counts within 1 %, not at 1
-    ft[2, 1] = FRICTION * fn[2] * 0.995
-    d = plasticity_statistics(network(chain(4), fn, ft), FRICTION, bins=10)
-    assert d["fraction_at_one"] == pytest.approx(0.5)
-    assert d["fraction_near_one"] == pytest.approx(0.75)
+    inside = ft.copy()
+    inside[2, 1] = FRICTION * fn[2] * 0.995
+    near = plasticity_statistics(network(chain(4), fn, inside), FRICTION, bins=10)
+    assert near["fraction_at_one"] == pytest.approx(0.5)
+    assert near["fraction_near_one"] == pytest.approx(0.75)
     assert d["n_contacts"] == 4
     width = d["x"][1] - d["x"][0]
     assert np.sum(d["p"]) * width == pytest.approx(1.0)
