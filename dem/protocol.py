@@ -56,6 +56,9 @@ class BlowUp(RuntimeError):
         self.diagnosis = diagnosis
         self.last_good = last_good
 
+    def __reduce__(self):  # picklable, so that a worker process can report it
+        return (BlowUp, (self.diagnosis, self.last_good))
+
 
 @dataclass(frozen=True)
 class Timing:

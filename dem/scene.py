@@ -288,7 +288,9 @@ def parse_scene(text, source="<scene>", base_dir=".", law_data=None) -> Scene:
     gas_rate = pr.get("gas_compression_rate_diameter_per_step")
     gas_phi = None
     if gas_rate is not None:
-        gas_rate = pr.number("gas_compression_rate_diameter_per_step", per_step, 1e-2)
+        gas_rate = pr.number(
+            "gas_compression_rate_diameter_per_step", per_step, 1e-2, lo_open=False
+        )
         gas_phi = pr.number("gas_phi", initial_phi, 0.6)
     elif pr.get("gas_phi") is not None:
         pr.fail("gas_phi", pr.get("gas_phi"), "needs gas_compression_rate_diameter_per_step")

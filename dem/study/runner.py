@@ -68,14 +68,14 @@ def _round_phi(phi):
 def compress_job(spec: dict) -> dict:
     """Compress a series from the gas to phi_max, storing states along the path."""
     from .. import io
-    from ..protocol import Run
+    from ..protocol import BlowUp, Run
     from ..scene import parse_scene
 
     out = Path(spec["dir"])
     out.mkdir(parents=True, exist_ok=True)
     (out / "path").mkdir(exist_ok=True)
     target = out / COMPRESS
-    done = target.exists() and _status(target) == "compressed"
+    done = target.exists() and _status(target) in ("compressed", "blow-up")
     if not done:
         if target.exists():
             run = io.resume(target)
@@ -94,9 +94,15 @@ def compress_job(spec: dict) -> dict:
                     shutil.copyfile(target, state.with_suffix(".tmp"))
                     os.replace(state.with_suffix(".tmp"), state)
 
-        run.execute(writer=writer, progress=False)
+        try:
+            run.execute(writer=writer, progress=False)
+        except BlowUp as err:
+            # compress.h5 keeps the last good state and the diagnosis; the series stops
+            return {"failed": err.diagnosis, "onset_phi": math.nan, "path_states": []}
         run.status = "compressed"
         io.write_run(target, run)
+    elif _status(target) == "blow-up":
+        return {"failed": _diagnosis(target), "onset_phi": math.nan, "path_states": []}
     return compression_summary(out, spec["pressure_scale_Pa"])
 
 
@@ -145,6 +151,11 @@ def packing_job(spec: dict) -> dict:
     except BlowUp:
         pass  # the run file holds the diagnosis and the last good state; verdict "failed"
     return packing_row(out)
+
+
+def _diagnosis(path) -> str:
+    with h5py.File(path, "r") as f:
+        return str(f.attrs["diagnosis"])
 
 
 def _status(path) -> str:
@@ -216,6 +227,9 @@ class SeriesDriver:
             "series": s.key,
         }
         (summary,) = yield [Job("compress", spec, f"{s.key} compression")]
+        if "failed" in summary:
+            self.note = f"the compression blew up: {summary['failed']}"
+            return
         self.path_states = summary["path_states"]
         if s.targets is not None:
             self.rows += yield [self._packing(phi, "target") for phi in s.targets]

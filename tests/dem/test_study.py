@@ -323,3 +323,26 @@ def test_dem_study_and_analyze_refuse_bad_input_with_one_line_and_status_2(tmp_p
     assert len(err.splitlines()) == 1 and "[study] scan_step = -1" in err
     assert main(["analyze", str(tmp_path / "empty")]) == 2
     assert "no run files" in capsys.readouterr().err
+
+
+def test_a_series_whose_compression_blows_up_is_reported_and_the_study_goes_on(tmp_path):
+    """Compressing far past the overlap the time step was made for stops that series with
+    the diagnosis (its compress.h5 keeps the last good state); the study still finishes."""
+    text = scene_text(
+        "emulsion",
+        count=100,
+        target_phi=0.95,
+        rate=2e-3,
+        max_overlap=0.05,
+        sample=100,
+        checkpoint=1000,
+        seed=3,
+    )
+    (tmp_path / "scene.toml").write_text(text)
+    (tmp_path / "study.toml").write_text(STUDY.replace("phi_max = 0.72", "phi_max = 0.95"))
+    result = run_study(
+        load_study(tmp_path / "study.toml"), tmp_path / "out", workers=1, progress=False
+    )
+    note = result["series"].iloc[0]["note"]
+    assert "compression blew up" in note and "max_overlap = 0.05" in note
+    assert result["index"].empty
