@@ -368,14 +368,15 @@ def radial_distribution_peaks(position, radius, box_length, bins=200):
     }
 
 
-def _json_ready(value):
-    # nan (no contacts, no peak) becomes null, the one missing value strict JSON has
+def json_ready(value):
+    """A copy that ``json.dumps`` writes as strict JSON: numpy types to Python ones, arrays
+    to lists, nan and inf to null (the one missing value strict JSON has)."""
     if isinstance(value, dict):
-        return {k: _json_ready(v) for k, v in value.items()}
+        return {k: json_ready(v) for k, v in value.items()}
     if isinstance(value, np.ndarray):
-        return _json_ready(value.tolist())
+        return json_ready(value.tolist())
     if isinstance(value, (list, tuple)):
-        return [_json_ready(v) for v in value]
+        return [json_ready(v) for v in value]
     if isinstance(value, (bool, np.bool_)):
         return bool(value)
     if isinstance(value, (int, np.integer)):
@@ -442,4 +443,4 @@ def micromechanics(record, bins=40, plasticity_bins=20, rdf_bins=200) -> dict:
             record.position, record.radius, record.box_length, rdf_bins
         ),
     }
-    return _json_ready(out)
+    return json_ready(out)

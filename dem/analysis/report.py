@@ -16,7 +16,7 @@ import pandas as pd
 from .. import __version__
 from . import figures
 from .critical import group_fits, load_index, table_one
-from .micromechanics import micromechanics
+from .micromechanics import json_ready, micromechanics
 
 PAPER_TABLE = Path(__file__).resolve().parents[1] / "data" / "table1.csv"
 PRESSURES_PER_GROUP = 4  # packings per group for the distributions (Figs. 8, 9, 11-13)
@@ -81,7 +81,7 @@ def analyze(study_dir, out_dir=None, confidence=0.95) -> Path:
         raise ValueError(f"{study_dir}: no run files (SERIES/phi_*.h5) to analyse")
     frame.to_csv(out / "index.csv", index=False)
     results = group_fits(frame, confidence)
-    (out / "fits.json").write_text(json.dumps(results, indent=1, default=_json_default))
+    (out / "fits.json").write_text(json.dumps(json_ready(results), indent=1))
     table = table_one(results, PAPER_TABLE)
     table.to_csv(out / "table1.csv", index=False)
 
@@ -90,14 +90,6 @@ def analyze(study_dir, out_dir=None, confidence=0.95) -> Path:
     path = out / "report.md"
     path.write_text(text)
     return path
-
-
-def _json_default(value):
-    if isinstance(value, (np.integer,)):
-        return int(value)
-    if isinstance(value, (np.floating,)):
-        return float(value)
-    return str(value)
 
 
 def _figures(frame, results, out) -> dict:
@@ -149,7 +141,7 @@ def _figures(frame, results, out) -> dict:
             m["group"] = int(group)
             entries.append(m)
         micro[group] = entries
-    (out / "micromechanics.json").write_text(json.dumps(micro, default=_json_default))
+    (out / "micromechanics.json").write_text(json.dumps(json_ready(micro)))
     for system, frictional in (("emulsion", False), ("granular", True)):
         groups = [
             r
