@@ -244,6 +244,8 @@ class SeriesDriver:
         batch = [onset + k * step for k in (-2, -1, 0, 1)]
         while True:
             batch = [p for p in batch if lo_lim < p <= self.phi_max and not self._have(p)]
+            if not batch and not self.rows:  # the onset lies outside the stored path
+                batch = [min(max(onset, lo_lim + step), self.phi_max)]
             if batch:
                 self.rows += yield [self._packing(p, "scan") for p in batch]
             low, high = bracket(self.rows)
