@@ -18,7 +18,7 @@ from pathlib import Path
 import tomli_w
 import tomllib
 
-from ..scene import Scene, SceneError, _Table, parse_scene
+from ..scene import Integrator, Scene, SceneError, _Table, parse_scene
 
 FITTED = "fitted"  # law_file value: the law emulsion_fit fits from the study's stack
 
@@ -53,6 +53,7 @@ class Series:
     targets: tuple[float, ...] | None  # None: auto
     phi_max: float
     law_file_fitted: bool
+    integrator: Integrator
 
     def scene_toml(self, target_phi=None, law_file=None, compress_only=False) -> str:
         """Scene of the packing at ``target_phi`` (default: the series' compression to
@@ -150,6 +151,19 @@ def parse_study(text, source="<study>", base_dir=".") -> Study:
     # seed-major order (the runner starts series in this order): a study cut short has
     # every law and rate of its first seed before any of the second
     series = [s for _, s in sorted(series, key=lambda item: item[0])]
+    # the per-step rate means another physical rate when the time step (a fraction of the
+    # contact time) or max_overlap (where the contact time is taken) changes: one study,
+    # one of each, so that its rates compare
+    first = series[0]
+    for s in series[1:]:
+        for key in ("time_step_fraction", "max_overlap"):
+            a, b = getattr(first.integrator, key), getattr(s.integrator, key)
+            if a != b:
+                raise SceneError(
+                    f"{source}: [[series]] {s.key}: [integrator] {key} = {b!r} differs from "
+                    f"{a!r} of {first.key}; a study holds it fixed so that its per-step rates "
+                    "compare"
+                )
     return Study(
         name, source, text, resolution, path_phi_min, scan_step, ladder, stack_path, tuple(series)
     )
@@ -252,6 +266,7 @@ def _expand(block, k, source, base_dir, stack):
             targets,
             phi_max,
             fitted and law == "emulsion",
+            base.integrator,
         )
         if not s.law_file_fitted:
             try:

@@ -346,3 +346,14 @@ def test_a_series_whose_compression_blows_up_is_reported_and_the_study_goes_on(t
     note = result["series"].iloc[0]["note"]
     assert "compression blew up" in note and "max_overlap = 0.05" in note
     assert result["index"].empty
+
+
+def test_a_study_holds_the_time_step_and_max_overlap_fixed(tmp_path):
+    """The per-step rate changes its physical meaning with the time-step fraction and with
+    max_overlap (where the contact time is taken): one study, one of each."""
+    _tiny_study(tmp_path)
+    other = (tmp_path / "scene.toml").read_text().replace("max_overlap = 0.2", "max_overlap = 0.1")
+    (tmp_path / "other.toml").write_text(other)
+    text = STUDY + '\n[[series]]\nname = "em2"\nscene = "other.toml"\nphi_max = 0.72\n'
+    with pytest.raises(Exception, match=r"\[integrator\] max_overlap = 0.1 differs from 0.2"):
+        parse_study(text, source="study.toml", base_dir=tmp_path)
