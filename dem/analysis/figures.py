@@ -474,3 +474,44 @@ def plot_stress_vs_z(entries, path, z_c=None):
     ax.set_title(r"$\mu = \infty$", fontsize=10)
     _legend(ax)
     return _save(fig, path)
+
+
+def plot_pressure_evolution(entries, path):
+    """Pressure against time during the relaxation, either side of phi_c (paper Fig. 3).
+
+    Parameters
+    ----------
+    entries : list of dict
+        Each with ``label``, ``step`` (steps since the relaxation began) and
+        ``pressure_Pa`` (Pa) arrays, and optional ``phi``; zero pressures are drawn at the
+        bottom of the log axis, as the paper's falling curve.
+    path : str or pathlib.Path
+
+    Returns
+    -------
+    pathlib.Path
+    """
+    fig, axes = _figure()
+    ax = axes[0, 0]
+    positive = np.concatenate(
+        [_array(e["pressure_Pa"])[_array(e["pressure_Pa"]) > 0] for e in entries] or [[]]
+    )
+    floor = positive.min() / 10 if positive.size else 1e-12
+    for k, entry in enumerate(entries):
+        p = _array(entry["pressure_Pa"])
+        ax.plot(
+            _array(entry["step"]),
+            np.where(p > 0, p, floor),
+            "-" if k % 2 == 0 else "o",
+            ms=3,
+            color=_colour(k),
+            label=_label(entry),
+        )
+    if ax.lines:
+        ax.set_yscale("log")
+    else:
+        _no_data(ax)
+    ax.set_xlabel("MD steps since the compression stopped")
+    ax.set_ylabel(r"pressure $\sigma$ (Pa)")
+    _legend(ax)
+    return _save(fig, path)

@@ -124,6 +124,10 @@ def _figures(frame, results, out) -> dict:
     ):
         chosen = [e for r, e in series if test(r)]
         if chosen:
+            figs[f"pressure_evolution_{system}"] = figures.plot_pressure_evolution(
+                _bracket_histories(frame, [r for r, _ in series if test(r)]),
+                out / f"fig3_pressure_evolution_{system}.png",
+            )
             figs[f"equation_of_state_{system}"] = figures.plot_equation_of_state(
                 chosen, out / f"fig4_equation_of_state_{system}.png"
             )
@@ -212,6 +216,32 @@ def _figures(frame, results, out) -> dict:
             )
         figs["stress_vs_z"] = figures.plot_stress_vs_z(entries, out / "fig7_stress_vs_z.png")
     return figs
+
+
+def _bracket_histories(frame, results) -> list[dict]:
+    """Relaxation pressure of the two packings either side of each group's phi_c (Fig. 3)."""
+    import h5py
+
+    entries = []
+    for r in results:
+        low, high = r["phi_c_bracket"]
+        if not (math.isfinite(low) and math.isfinite(high)):
+            continue
+        g = frame[frame.group == r["group"]]
+        for phi, side in ((high, "jammed"), (low, "unjammed")):
+            row = g.iloc[int(np.argmin(np.abs(g.phi.to_numpy() - phi)))]
+            with h5py.File(row.run_file, "r") as f:
+                stage = f["timeseries/stage"][...] == 1
+                step = f["timeseries/step"][...][stage]
+                pressure = f["timeseries/pressure_Pa"][...][stage]
+            entries.append(
+                {
+                    "label": f"{r['label']}: phi = {row.phi:.5f} ({side})",
+                    "step": step - step[0],
+                    "pressure_Pa": pressure,
+                }
+            )
+    return entries
 
 
 def _report(study_dir, frame, results, table, figs) -> str:
