@@ -87,6 +87,21 @@ def _legend(ax, **kwargs):
         ax.legend(frameon=False, fontsize=8, **kwargs)
 
 
+def _finish(ax, xlabel, ylabel, *, log="", empty="no data", **legend):
+    """Log scales (``log`` holds "x" and/or "y") if anything was drawn, else a note; the
+    axis labels (with units) and the legend."""
+    if ax.lines:
+        if "x" in log:
+            ax.set_xscale("log")
+        if "y" in log:
+            ax.set_yscale("log")
+    else:
+        _no_data(ax, empty)
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    _legend(ax, **legend)
+
+
 def _fit_value(fit, name):
     v = (fit or {}).get(name)
     return None if v is None or not math.isfinite(float(v)) else float(v)
@@ -269,13 +284,12 @@ def plot_participation(entries, path):
             color=_colour(k),
             label=_label(s),
         )
-    if ax.lines:
-        ax.set_xscale("log")
-    else:
-        _no_data(ax)
-    ax.set_xlabel(r"pressure $\sigma$ (Pa)")
-    ax.set_ylabel(r"participation number $\Gamma$ (Eq. 11; 1 if homogeneous)")
-    _legend(ax)
+    _finish(
+        ax,
+        r"pressure $\sigma$ (Pa)",
+        r"participation number $\Gamma$ (Eq. 11; 1 if homogeneous)",
+        log="x",
+    )
     return _save(fig, path)
 
 
@@ -312,12 +326,14 @@ def plot_plasticity(entries, path):
             color=_colour(k),
             label=label,
         )
-    if not ax.lines:
-        _no_data(ax, r"no packing with finite friction $\mu$")
     ax.set_xlim(0.0, 1.0)
-    ax.set_xlabel(r"plasticity index $\Sigma = F_t / (\mu F_n)$ (dimensionless)")
-    ax.set_ylabel(r"$P(\Sigma)$ (probability density in $\Sigma$)")
-    _legend(ax, loc="upper left")
+    _finish(
+        ax,
+        r"plasticity index $\Sigma = F_t / (\mu F_n)$ (dimensionless)",
+        r"$P(\Sigma)$ (probability density in $\Sigma$)",
+        empty=r"no packing with finite friction $\mu$",
+        loc="upper left",
+    )
     return _save(fig, path)
 
 
@@ -355,11 +371,7 @@ def plot_radial_distribution(entries, path):
             if at is not None and math.isfinite(at):
                 # the peak names go in the legend once, from the first entry
                 ax.axvline(at, color=colour, ls=ls, lw=0.8, label=text if k == 0 else None)
-    if not ax.lines:
-        _no_data(ax)
-    ax.set_xlabel(r"$r / D$ (mean diameters)")
-    ax.set_ylabel(r"$g(r)$ (dimensionless)")
-    _legend(ax)
+    _finish(ax, r"$r / D$ (mean diameters)", r"$g(r)$ (dimensionless)")
     return _save(fig, path)
 
 
@@ -402,11 +414,7 @@ def plot_contact_numbers(entries, path):
         if entry.get("pressure_Pa") is not None and entry.get("floater_fraction") is not None:
             pressures.append(entry["pressure_Pa"])
             floaters.append(entry["floater_fraction"])
-    if not ax.lines:
-        _no_data(ax)
-    ax.set_xlabel("contacts per particle $z$")
-    ax.set_ylabel("$P(z)$ (fraction of non-floaters)")
-    _legend(ax)
+    _finish(ax, "contacts per particle $z$", "$P(z)$ (fraction of non-floaters)")
     p, f = np.asarray(pressures, float), np.asarray(floaters, float)
     order = np.argsort(p)
     ok = p[order] > 0
@@ -507,11 +515,5 @@ def plot_pressure_evolution(entries, path):
             color=_colour(k),
             label=_label(entry),
         )
-    if ax.lines:
-        ax.set_yscale("log")
-    else:
-        _no_data(ax)
-    ax.set_xlabel("MD steps since the compression stopped")
-    ax.set_ylabel(r"pressure $\sigma$ (Pa)")
-    _legend(ax)
+    _finish(ax, "MD steps since the compression stopped", r"pressure $\sigma$ (Pa)", log="y")
     return _save(fig, path)

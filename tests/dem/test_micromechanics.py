@@ -365,3 +365,15 @@ def test_tangential_force_figure_and_dataframe_series(tmp_path):
     ).assign(label="a")
     assert figures.plot_equation_of_state(frame, tmp_path / "eos.png").stat().st_size > 1000
     assert figures.plot_participation(frame, tmp_path / "gamma.png").stat().st_size > 1000
+
+
+def test_pressure_evolution_figure_draws_a_decay_to_zero(tmp_path):
+    """Fig. 3: a jammed packing's pressure levels off, an unjammed one's falls to zero
+    (drawn at the floor of the log axis)."""
+    step = np.arange(0, 20001, 500)
+    entries = [
+        {"label": "jammed", "step": step, "pressure_Pa": 10.0 + 5.0 * np.exp(-step / 3e3)},
+        {"label": "unjammed", "step": step, "pressure_Pa": np.where(step < 1e4, 1.0, 0.0)},
+    ]
+    path = figures.plot_pressure_evolution(entries, tmp_path / "fig3.png")
+    assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
