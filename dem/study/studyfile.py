@@ -10,6 +10,7 @@ the table, the field and the allowed range in one line.
 
 from __future__ import annotations
 
+import copy
 import itertools
 import math
 from dataclasses import dataclass
@@ -58,7 +59,7 @@ class Series:
     def scene_toml(self, target_phi=None, law_file=None, compress_only=False) -> str:
         """Scene of the packing at ``target_phi`` (default: the series' compression to
         phi_max; ``compress_only`` drops its relaxation)."""
-        data = _deep_copy(self.scene_data)
+        data = copy.deepcopy(self.scene_data)
         data["protocol"]["target_phi"] = float(self.phi_max if target_phi is None else target_phi)
         if compress_only:
             data["protocol"].setdefault("relaxation", {})["max_steps"] = 0
@@ -83,10 +84,6 @@ class Study:
     ladder: Ladder
     stack: str | None
     series: tuple[Series, ...]
-
-
-def _deep_copy(data):
-    return {k: _deep_copy(v) if isinstance(v, dict) else v for k, v in data.items()}
 
 
 def _rate_text(rate):
@@ -243,7 +240,7 @@ def _expand(block, k, source, base_dir, stack):
     out = []
     for (law, mu), rate, seed in itertools.product(variants, rates, seeds):
         rank = seeds.index(seed)
-        data = _deep_copy(scene_data)
+        data = copy.deepcopy(scene_data)
         contact = data.setdefault("contact", {})
         contact["law"] = law
         if frictional:
