@@ -49,11 +49,12 @@ from .studyfile import Series, Study
 
 COMPRESS = "compress.h5"
 # the first scan of an auto series is centred on the onset of rigidity seen during the
-# compression: the first sample with a pressure above this fraction of the law's modulus
-# scale and at least d + 1 = 4 contacts per particle (floaters excluded); a gas compressed
-# fast has collision pressure, but not four contacts a particle
-ONSET_PRESSURE_FRACTION = 1e-6
-ONSET_COORDINATION = 4.0
+# compression: the first sample whose pressure exceeds this fraction of the pressure at
+# phi_max. With P ~ (phi - phi_c)^alpha, alpha in [1, 1.5], and phi_max - phi_c ~ 0.08, that
+# is phi - phi_c ~ 1e-3; a fast-compressed gas's collision pressure stays far below it, and
+# the fraction is free of units (the modulus scale was not: Z and P thresholds tied to it
+# put the onset of a slowly compressed emulsion 0.09 below phi_c)
+ONSET_PRESSURE_FRACTION = 1e-3
 
 
 def _phi_name(phi):
@@ -103,20 +104,18 @@ def compress_job(spec: dict) -> dict:
         io.write_run(target, run)
     elif _status(target) == "blow-up":
         return {"failed": _diagnosis(target), "onset_phi": math.nan, "path_states": []}
-    return compression_summary(out, spec["pressure_scale_Pa"])
+    return compression_summary(out)
 
 
-def compression_summary(series_dir, pressure_scale_Pa) -> dict:
+def compression_summary(series_dir) -> dict:
     """Stored path states and the onset of rigidity seen during the compression."""
     series_dir = Path(series_dir)
     with h5py.File(series_dir / COMPRESS, "r") as f:
         phi = f["timeseries/phi"][...]
         pressure = f["timeseries/pressure_Pa"][...]
-        stage = f["timeseries/stage"][...]
-        z = f["timeseries/coordination_number"][...]
-    rigid = (stage == 0) & (pressure > ONSET_PRESSURE_FRACTION * pressure_scale_Pa)
-    rigid &= z >= ONSET_COORDINATION
-    onset = float(phi[np.argmax(rigid)]) if rigid.any() else math.nan
+    final = pressure[-1]
+    rigid = pressure > ONSET_PRESSURE_FRACTION * final
+    onset = float(phi[np.argmax(rigid)]) if final > 0 and rigid.any() else math.nan
     states = sorted(
         (int(p.stem.split("_")[1]), str(p)) for p in (series_dir / "path").glob("step_*.h5")
     )
@@ -190,8 +189,6 @@ class SeriesDriver:
         self.law_file = law_file
         self.rows: list[dict] = []
         self.note = ""
-        scene = series.scene_at(law_file=law_file)
-        self.pressure_scale = scene.contact_law().pressure_scale_Pa
         self.phi_max = series.phi_max
         self.path_states: list = []
 
@@ -223,7 +220,6 @@ class SeriesDriver:
             "source": f"series {s.key}",
             "base_dir": s.base_dir,
             "path_phi_min": st.path_phi_min,
-            "pressure_scale_Pa": self.pressure_scale,
             "series": s.key,
         }
         (summary,) = yield [Job("compress", spec, f"{s.key} compression")]

@@ -77,7 +77,6 @@ def test_branched_packing_equals_an_independent_run_bit_for_bit(tmp_path, law):
             "source": "series",
             "base_dir": ".",
             "path_phi_min": 0.3,
-            "pressure_scale_Pa": 1.0,
             "series": "s",
         }
     )
