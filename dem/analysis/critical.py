@@ -34,6 +34,8 @@ MIN_FIT_POINTS = 4
 # that reaches the edge is reported open (the data do not bound it)
 PHI_C_SEARCH = 0.1
 Z_C_SEARCH = 3.0
+# the second, narrower fit range: jammed packings within this of the lowest jammed phi
+NEAR_RANGE = 0.02
 
 
 def load_index(study_dir) -> pd.DataFrame:
@@ -119,6 +121,7 @@ def _fits(jammed, res, confidence) -> dict:
         "coordination_fit": None,
         "coordination_fit_paper_z": None,
         "stress_coordination_fit": None,
+        "pressure_fit_near": None,
     }
     if len(jammed) < MIN_FIT_POINTS:
         res["flags"].append(f"only {len(jammed)} jammed packings: no fit")
@@ -135,6 +138,18 @@ def _fits(jammed, res, confidence) -> dict:
         res["flags"].append(f"pressure fit failed: {err}")
         return out
     out["pressure_fit"] = p_fit.as_dict()
+    # the same fit over the packings nearest phi_c only: how much alpha owes to the range
+    near = phi <= phi.min() + NEAR_RANGE
+    if near.sum() >= MIN_FIT_POINTS and near.sum() < phi.size:
+        try:
+            out["pressure_fit_near"] = fits.threshold_power_law_fit(
+                phi[near],
+                jammed.pressure_Pa.to_numpy()[near],
+                confidence=confidence,
+                lowest_threshold=phi.min() - PHI_C_SEARCH,
+            ).as_dict()
+        except ValueError:
+            pass
     low, high = res["phi_c_bracket"]
     if math.isfinite(low) and p_fit.threshold_interval[1] < low:
         res["flags"].append(

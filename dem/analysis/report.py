@@ -359,6 +359,13 @@ def _report(study_dir, frame, results, table, figs) -> str:
                 f"alpha = {_with_interval(pf, 'exponent')}, log-residual sd "
                 f"{pf['residual_sd']:.3g}."
             )
+        nf = r["pressure_fit_near"]
+        if nf:
+            lines.append(
+                f"- The same fit over phi in [{nf['x_range'][0]:.5f}, {nf['x_range'][1]:.5f}] "
+                f"only ({nf['n_points']} packings nearest phi_c): phi_c = "
+                f"{_with_interval(nf, 'threshold', 5)}, alpha = {_with_interval(nf, 'exponent')}."
+            )
         for key, name in (
             ("coordination_fit", "rattlers removed"),
             ("coordination_fit_paper_z", "floaters excluded"),
