@@ -190,6 +190,8 @@ def _sweep(args):
 def cmd_demo(args):
     """The README's main job: the quick preset (law fitted from the bundled stack, emulsion
     and granular series), then its analysis and report."""
+    import pandas as pd
+
     from .analysis.report import analyze
     from .study.runner import run_study
     from .study.studyfile import load_study
@@ -203,8 +205,6 @@ def cmd_demo(args):
     )
     result = run_study(study, out, progress=not args.quiet)
     report = analyze(out)
-    import pandas as pd
-
     table = pd.read_csv(report.parent / "table1.csv")
     print(f"{'series':40s} {'phi_c bracket':>22s} {'phi_c fit':>9s} {'alpha':>6s} {'Z_c':>6s}")
     for _, t in table.iterrows():
