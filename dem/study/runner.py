@@ -261,10 +261,18 @@ class SeriesDriver:
                     break
                 batch = [nxt, nxt - step]
         # bisection along the stored path; an undecided midpoint is stepped around (the
-        # midpoints of its two halves), never counted on either side
+        # midpoints of its two halves), never counted on either side, until the series has
+        # max_undecided of them: each costs the whole relaxation budget
         while True:
             low, high = bracket(self.rows)
             if not (math.isfinite(low) and high - low > st.phi_resolution):
+                break
+            undecided = sum(r["verdict"] == "undecided" for r in self.rows)
+            if undecided >= st.max_undecided:
+                self.note = (
+                    f"bisection stopped at {undecided} undecided states (max_undecided), "
+                    f"bracket width {high - low:.2g}"
+                )
                 break
             mid = 0.5 * (low + high)
             batch = [mid] if not self._have(mid) else [0.5 * (low + mid), 0.5 * (mid + high)]

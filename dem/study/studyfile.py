@@ -81,6 +81,7 @@ class Study:
     phi_resolution: float
     path_phi_min: float
     scan_step: float
+    max_undecided: int
     ladder: Ladder
     stack: str | None
     series: tuple[Series, ...]
@@ -119,6 +120,7 @@ def parse_study(text, source="<study>", base_dir=".") -> Study:
     resolution = st.number("phi_resolution", 0.0, 0.1, 1e-3)
     path_phi_min = st.number("path_phi_min", 0.0, 0.95, 0.5)
     scan_step = st.number("scan_step", 0.0, 0.1, 0.01)
+    max_undecided = st.number("max_undecided", 0, 1000, 4, integer=True, lo_open=False)
     stack = st.get("stack")
     if stack is not None and not isinstance(stack, str):
         st.fail("stack", stack, "must be the path of a confocal stack (HDF5 or TIFF)")
@@ -162,7 +164,16 @@ def parse_study(text, source="<study>", base_dir=".") -> Study:
                     "compare"
                 )
     return Study(
-        name, source, text, resolution, path_phi_min, scan_step, ladder, stack_path, tuple(series)
+        name,
+        source,
+        text,
+        resolution,
+        path_phi_min,
+        scan_step,
+        max_undecided,
+        ladder,
+        stack_path,
+        tuple(series),
     )
 
 
