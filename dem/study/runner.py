@@ -87,6 +87,7 @@ def compress_job(spec: dict) -> dict:
 
         def writer(r):
             io.write_run(target, r)
+            _stop_if_orphaned(spec)
             s = r.state
             if s.stage == "compress" and s.step % r.scene.run.checkpoint_interval_steps == 0:
                 if r.timeseries["phi"][-1] >= path_phi_min:
@@ -145,11 +146,25 @@ def packing_job(spec: dict) -> dict:
         usable = [p for step, p in spec["path_states"] if step <= shared]
         run = io.resume(usable[-1], scene=scene) if usable else Run.start(scene)
     run.annotations = {"study_series": spec["series"], "study_role": spec["role"]}
+
+    def writer(r):
+        io.write_run(out, r)
+        _stop_if_orphaned(spec)
+
     try:
-        run.execute(writer=lambda r: io.write_run(out, r), progress=False)
+        run.execute(writer=writer, progress=False)
     except BlowUp:
         pass  # the run file holds the diagnosis and the last good state; verdict "failed"
     return packing_row(out)
+
+
+def _stop_if_orphaned(spec):
+    """End a worker whose study was killed (``kill -9`` of the main process leaves the
+    workers running): right after a checkpoint, so that the resumed study, which may run
+    the same packing, never races it for the file."""
+    study = spec.get("study_pid")
+    if study is not None and os.getppid() != study:
+        os._exit(1)
 
 
 def _diagnosis(path) -> str:
@@ -205,6 +220,7 @@ class SeriesDriver:
             "path_states": self.path_states,
             "series": s.key,
             "role": role,
+            "study_pid": os.getpid(),
         }
         return Job("packing", spec, f"{s.key} phi={phi:.5f}")
 
@@ -221,6 +237,7 @@ class SeriesDriver:
             "base_dir": s.base_dir,
             "path_phi_min": st.path_phi_min,
             "series": s.key,
+            "study_pid": os.getpid(),
         }
         (summary,) = yield [Job("compress", spec, f"{s.key} compression")]
         if "failed" in summary:
