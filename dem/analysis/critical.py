@@ -107,6 +107,8 @@ def group_fits(frame: pd.DataFrame, confidence=0.95) -> list[dict]:
                 g.verdict == "undecided", ["series", "phi", "relaxation_drift"]
             ].to_dict("records"),
             "failed": g.loc[g.verdict == "failed", ["series", "phi"]].to_dict("records"),
+            # a study stopped mid-relaxation leaves these: resumable, not yet classified
+            "unfinished": g.loc[g.verdict == "running", ["series", "phi"]].to_dict("records"),
             "flags": [],
         }
         jammed = g[g.verdict == "jammed"].sort_values("phi")

@@ -387,6 +387,11 @@ def _report(study_dir, frame, results, table, figs) -> str:
                 f"- undecided: {u['series']} at phi = {u['phi']:.6f} (drift "
                 f"{_fmt(u['relaxation_drift'], 3)} per window)"
             )
+        for u in r["unfinished"]:
+            lines.append(
+                f"- unfinished (the study was stopped; rerun it to finish): "
+                f"{u['series']} at phi = {u['phi']:.6f}"
+            )
         for flag in r["flags"]:
             lines.append(f"- **flag:** {flag}")
         lines.append("")
