@@ -48,13 +48,14 @@ from .index import packing_row, verdict_of
 from .studyfile import Series, Study
 
 COMPRESS = "compress.h5"
-# the first scan of an auto series is centred on the onset of rigidity seen during the
-# compression: the first sample whose pressure exceeds this fraction of the pressure at
-# phi_max. With P ~ (phi - phi_c)^alpha, alpha in [1, 1.5], and phi_max - phi_c ~ 0.08, that
-# is phi - phi_c ~ 1e-3; a fast-compressed gas's collision pressure stays far below it, and
-# the fraction is free of units (the modulus scale was not: Z and P thresholds tied to it
-# put the onset of a slowly compressed emulsion 0.09 below phi_c)
-ONSET_PRESSURE_FRACTION = 1e-3
+# The first scan of an auto series is centred where the compression's coordination number
+# (floaters excluded) first reaches the isostatic value, 2d = 6 frictionless and d + 1 = 4
+# with friction (the mu = inf limit): measured on our compressions, Z = 6 at phi = 0.63 for
+# emulsions of phi_c ~ 0.635, Z = 4 at phi ~ 0.51 for mu = 0.3 grains of phi_c ~ 0.565 (the
+# scan then climbs). Pressure thresholds, tied to the modulus or to P(phi_max), and the
+# steepest rise of log P put the onset 0.05-0.2 low or scattered it at N = 500: the flowing
+# packing's own pressure passes them first.
+ISOSTATIC_Z = {False: 6.0, True: 4.0}
 
 
 def _phi_name(phi):
@@ -113,10 +114,12 @@ def compression_summary(series_dir) -> dict:
     series_dir = Path(series_dir)
     with h5py.File(series_dir / COMPRESS, "r") as f:
         phi = f["timeseries/phi"][...]
-        pressure = f["timeseries/pressure_Pa"][...]
-    final = pressure[-1]
-    rigid = pressure > ONSET_PRESSURE_FRACTION * final
-    onset = float(phi[np.argmax(rigid)]) if final > 0 and rigid.any() else math.nan
+        z = f["timeseries/coordination_number"][...]
+        stage = f["timeseries/stage"][...]
+        friction = json.loads(f.attrs["law_json"]).get("friction", 0.0)
+    frictional = friction == "inf" or float(friction) > 0
+    rigid = (stage == 0) & (z >= ISOSTATIC_Z[frictional])
+    onset = float(phi[np.argmax(rigid)]) if rigid.any() else math.nan
     states = sorted(
         (int(p.stem.split("_")[1]), str(p)) for p in (series_dir / "path").glob("step_*.h5")
     )
