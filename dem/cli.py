@@ -218,7 +218,7 @@ def cmd_demo(args):
 
 
 def cmd_study(args):
-    from .study.runner import run_study
+    from .study.runner import StudyLocked, run_study
     from .study.studyfile import load_study
 
     if bool(args.study) == bool(args.preset):
@@ -230,7 +230,10 @@ def cmd_study(args):
         f"dem {__version__}: study {study.name}, {len(study.series)} series -> {args.output}",
         file=sys.stderr,
     )
-    result = run_study(study, args.output, workers=args.workers or 0, progress=not args.quiet)
+    try:
+        result = run_study(study, args.output, workers=args.workers or 0, progress=not args.quiet)
+    except StudyLocked as err:
+        raise UsageError(str(err)) from None
     series = result["series"]
     for _, s in series.iterrows():
         print(

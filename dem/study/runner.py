@@ -356,10 +356,29 @@ def fit_law_from_stack(study: Study, out: Path, progress=True) -> Path:
     return law
 
 
+class StudyLocked(RuntimeError):
+    """Another ``dem study`` is running in the same directory."""
+
+
+def _lock(out: Path):
+    """Hold DIR/.lock for the life of the returned file: two studies writing one
+    directory would race for its run files."""
+    import fcntl
+
+    handle = open(out / ".lock", "w")
+    try:
+        fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        handle.close()
+        raise StudyLocked(f"{out}: another dem study is running in this directory") from None
+    return handle
+
+
 def run_study(study: Study, out, workers=0, progress=True) -> dict:
     """Run (or continue) ``study`` in directory ``out``; returns the index and series tables."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
+    lock = _lock(out)
     (out / "study.toml").write_text(study.text)
     t0 = time.time()
     law_file = None
@@ -419,6 +438,7 @@ def run_study(study: Study, out, workers=0, progress=True) -> dict:
     finally:
         bar.close()
         pool.shutdown(cancel_futures=True)
+        lock.close()
     index = pd.DataFrame(rows)
     series = pd.DataFrame([d.summary() for d in drivers])
     _write_csv(index, out / "index.csv")

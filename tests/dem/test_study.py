@@ -356,3 +356,15 @@ def test_a_study_holds_the_time_step_and_max_overlap_fixed(tmp_path):
     text = STUDY + '\n[[series]]\nname = "em2"\nscene = "other.toml"\nphi_max = 0.72\n'
     with pytest.raises(Exception, match=r"\[integrator\] max_overlap = 0.1 differs from 0.2"):
         parse_study(text, source="study.toml", base_dir=tmp_path)
+
+
+def test_two_studies_in_one_directory_are_refused(tmp_path):
+    """A second `dem study` on a directory in use would race the first for its files."""
+    from dem.study.runner import StudyLocked, _lock
+
+    out = tmp_path / "out"
+    out.mkdir()
+    held = _lock(out)
+    with pytest.raises(StudyLocked, match="another dem study is running"):
+        run_study(load_study(_tiny_study(tmp_path)), out, workers=1, progress=False)
+    held.close()
