@@ -29,6 +29,12 @@ GROUP_COLUMNS = [
     "scene.integrator.time_step_fraction",
     "scene.contact.law_file",
 ]
+# the knobs a label names when they differ between the groups of one analysis
+PROTOCOL_KNOBS = {
+    "scene.protocol.gas_compression_rate_diameter_per_step": "fast gas (D/step)",
+    "scene.integrator.damping": "damping (1/t_c)",
+    "scene.integrator.time_step_fraction": "dt (t_c)",
+}
 MIN_FIT_POINTS = 4
 # the free threshold of a fit is searched this far below the smallest x fitted; an interval
 # that reaches the edge is reported open (the data do not bound it)
@@ -50,11 +56,13 @@ def load_index(study_dir) -> pd.DataFrame:
             frame[column] = np.nan
     keys = frame[GROUP_COLUMNS].apply(lambda c: c.map(repr)).agg("|".join, axis=1)
     frame["group"] = pd.Categorical(keys).codes
-    frame["label"] = frame.apply(_label, axis=1)
+    # a label names the law and rate, and the protocol knobs that differ between groups
+    varying = [c for c in PROTOCOL_KNOBS if frame[c].map(repr).nunique() > 1]
+    frame["label"] = frame.apply(lambda row: _label(row, varying), axis=1)
     return frame
 
 
-def _label(row) -> str:
+def _label(row, varying=()) -> str:
     if row["law"] == "hertz_mindlin":
         mu = "inf" if math.isinf(row["friction"]) else f"{row['friction']:g}"
         name = f"granular mu={mu}"
@@ -64,9 +72,10 @@ def _label(row) -> str:
     else:
         name = row["law"]
     label = f"{name}, {row['compression_rate_diameter_per_step']:.3g} D/step"
-    gas = row.get("scene.protocol.gas_compression_rate_diameter_per_step")
-    if isinstance(gas, float) and math.isfinite(gas):
-        label += " + fast gas"  # the schedule itself is stated in the report's protocol
+    for column in varying:
+        value = row[column]
+        missing = value is None or (isinstance(value, float) and not math.isfinite(value))
+        label += f", {PROTOCOL_KNOBS[column]} " + ("none" if missing else f"{value:g}")
     return label
 
 

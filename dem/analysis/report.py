@@ -245,7 +245,6 @@ def _bracket_histories(frame, results) -> list[dict]:
 
 
 def _report(study_dir, frame, results, table, figs) -> str:
-    first = frame.iloc[0]
     lines = [
         f"# Jamming study `{Path(study_dir).name}`",
         "",
@@ -263,24 +262,28 @@ def _report(study_dir, frame, results, table, figs) -> str:
             f"{info['wall_s_this_invocation']:.0f} s (finished {info['finished']}).",
             "",
         ]
+    def values(column):  # every value a knob takes in the study
+        return ", ".join(sorted({f"{v:g}" for v in frame[column] if isinstance(v, float)}))
+
     lines += [
-        "## The protocol, held fixed within the study",
+        "## The protocol",
         "",
-        f"- Random gas at phi = {first['scene.protocol.initial_phi']:g} in a periodic cube, "
+        f"- Random gas at phi = {values('scene.protocol.initial_phi')} in a periodic cube, "
         "isotropic compression, constant-volume relaxation with global damping "
-        f"{first['scene.integrator.damping']:g} / t_c; time step "
-        f"{first['scene.integrator.time_step_fraction']:g} t_c (t_c = sqrt(m/k) at the "
-        f"largest allowed overlap xi/R = {first['scene.integrator.max_overlap']:g}).",
+        f"{values('scene.integrator.damping')} / t_c; time step "
+        f"{values('scene.integrator.time_step_fraction')} t_c (t_c = sqrt(m/k) at the "
+        f"largest allowed overlap xi/R = {values('scene.integrator.max_overlap')}); a "
+        "knob with several values names them in the series labels.",
         "- Rates are strains per step (the box side shrinks by the rate in mean diameters "
         "each step). Because t_c is taken at `max_overlap` and the step is a fraction of "
         "it, the same per-step rate means another physical rate when either changes: the "
         "table below gives each rate also per contact time and in m/s.",
     ]
-    gas = first.get("scene.protocol.gas_compression_rate_diameter_per_step")
-    if gas is not None and isinstance(gas, float) and math.isfinite(gas):
+    if values("scene.protocol.gas_compression_rate_diameter_per_step"):
         lines.append(
-            f"- Named schedule: the contact-free gas is compressed at {gas:g} D/step up to "
-            f"phi = {first['scene.protocol.gas_phi']:g}, then at the series' rate."
+            "- Named schedule: the contact-free gas is compressed at "
+            f"{values('scene.protocol.gas_compression_rate_diameter_per_step')} D/step up to "
+            f"phi = {values('scene.protocol.gas_phi')}, then at the series' rate."
         )
     lines += [
         "- Verdicts: *jammed* = the pressure's linear trend over the last window changed it "
