@@ -218,7 +218,7 @@ def cmd_demo(args):
 
 
 def cmd_study(args):
-    from .study.runner import StudyLocked, run_study
+    from .study.runner import StudyLocked, StudyMismatch, run_study
     from .study.studyfile import load_study
 
     if bool(args.study) == bool(args.preset):
@@ -232,7 +232,7 @@ def cmd_study(args):
     )
     try:
         result = run_study(study, args.output, workers=args.workers or 0, progress=not args.quiet)
-    except StudyLocked as err:
+    except (StudyLocked, StudyMismatch) as err:
         raise UsageError(str(err)) from None
     series = result["series"]
     for _, s in series.iterrows():

@@ -262,6 +262,7 @@ def _report(study_dir, frame, results, table, figs) -> str:
             f"{info['wall_s_this_invocation']:.0f} s (finished {info['finished']}).",
             "",
         ]
+
     def values(column):  # every value a knob takes in the study
         return ", ".join(sorted({f"{v:g}" for v in frame[column] if isinstance(v, float)}))
 

@@ -48,6 +48,12 @@ from .index import packing_row, verdict_of
 from .studyfile import Series, Study
 
 COMPRESS = "compress.h5"
+
+
+class StudyMismatch(RuntimeError):
+    """A study directory holds runs of other scenes than the study file's."""
+
+
 # The first scan of an auto series is centred where the compression's coordination number
 # (floaters excluded) first reaches the isostatic value, 2d = 6 frictionless and d + 1 = 4
 # with friction (the mu = inf limit): measured on our compressions, Z = 6 at phi = 0.63 for
@@ -77,6 +83,15 @@ def compress_job(spec: dict) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     (out / "path").mkdir(exist_ok=True)
     target = out / COMPRESS
+    if target.exists():
+        with h5py.File(target, "r") as f:
+            stored = str(f.attrs["scene_toml"])
+        if stored != spec["scene_toml"]:
+            raise StudyMismatch(
+                f"{target}: holds the compression of another scene than {spec['source']} "
+                "(the study file changed?); give a new study directory, or delete this series' "
+                "folder to run it anew"
+            )
     done = target.exists() and _status(target) in ("compressed", "blow-up")
     if not done:
         if target.exists():

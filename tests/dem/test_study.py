@@ -368,3 +368,20 @@ def test_two_studies_in_one_directory_are_refused(tmp_path):
     with pytest.raises(StudyLocked, match="another dem study is running"):
         run_study(load_study(_tiny_study(tmp_path)), out, workers=1, progress=False)
     held.close()
+
+
+def test_a_series_folder_holding_another_compression_is_refused(tmp_path):
+    """Resuming must not mix runs of two scenes: a changed study file stops with a message."""
+    from dem.study.runner import StudyMismatch
+
+    spec = {
+        "dir": str(tmp_path / "series"),
+        "scene_toml": _scene("linear", 0.66).replace("max_steps = 3000", "max_steps = 0"),
+        "source": "series",
+        "base_dir": ".",
+        "path_phi_min": 0.5,
+        "series": "s",
+    }
+    compress_job(spec)
+    with pytest.raises(StudyMismatch, match="another scene"):
+        compress_job(dict(spec, scene_toml=spec["scene_toml"].replace("0.66", "0.67")))
