@@ -450,16 +450,22 @@ def _comparison(results, figs) -> list[str]:
             f"- {r['label']}: phi_c = {_fmt(value, 5)} [{_fmt(lo, 5)}, {_fmt(hi, 5)}], "
             f"bracket [{_fmt(r['phi_c_bracket'][0], 5)}, {_fmt(r['phi_c_bracket'][1], 5)}]."
         )
-    if len(granular) > 1:
-        values = [phi_c(r)[0] for r in granular]
+    fitted = [r for r in granular if r["pressure_fit"]]
+    if len(fitted) > 1:
+        values = [phi_c(r)[0] for r in fitted]
         falling = all(a > b for a, b in zip(values, values[1:]))
-        fast, slow = phi_c(granular[0])[1], phi_c(granular[-1])[1]
+        fast, slow = phi_c(fitted[0])[1], phi_c(fitted[-1])[1]
         separate = slow[1] < fast[0]
+        brackets = ", ".join(
+            f"[{_fmt(r['phi_c_bracket'][0], 5)}, {_fmt(r['phi_c_bracket'][1], 5)}]"
+            for r in granular
+        )
         lines.append(
-            f"- Granular mu = 0.3, fastest to slowest rate: phi_c "
+            f"- Granular mu = 0.3, fastest to slowest fitted rate: phi_c "
             f"{'falls monotonically' if falling else 'does not fall monotonically'} "
             f"({', '.join(_fmt(v, 5) for v in values)}); the extremes' intervals "
-            f"{'do not overlap' if separate else 'overlap'} (the paper: 0.604 down to 0.576)."
+            f"{'do not overlap' if separate else 'overlap'} (the paper: 0.604 down to 0.576). "
+            f"Brackets, fastest to slowest: {brackets}."
         )
     if emulsion and granular:
         e = np.nanmean([phi_c(r)[0] for r in emulsion])
