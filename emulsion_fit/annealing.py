@@ -45,11 +45,17 @@ def _occ(dz, dy, dx, R, s2z, s2y, s2x):
     r = math.sqrt(r2)
     if r < 1e-6:
         r = 1e-6
-    s = (
-        math.sqrt((dz * dz * s2z + dy * dy * s2y + dx * dx * s2x) / max(r2, 1e-12))
-        if r2 > 1e-12
-        else math.sqrt((s2z + s2y + s2x) / 3)
-    )
+    if r2 > 1e-12:
+        inv = 1.0 / r2
+        sn2 = (dz * dz * s2z + dy * dy * s2y + dx * dx * s2x) * inv
+        sn4 = (dz * dz * s2z * s2z + dy * dy * s2y * s2y + dx * dx * s2x * s2x) * inv
+        # the curved surface seen through the tangential blur spreads the edge along n by
+        # var(|t|^2 / 2R) = tr(Sigma_t^2) / (2 R^2), Sigma_t the tangential covariance
+        t4 = s2z * s2z + s2y * s2y + s2x * s2x - 2.0 * sn4 + sn2 * sn2
+        s = math.sqrt(sn2 + t4 / (2.0 * R * R))
+    else:
+        sn2 = (s2z + s2y + s2x) / 3
+        s = math.sqrt(sn2)
     u = (r - R) / s
     if u < -CUT:
         return 1.0
@@ -59,7 +65,7 @@ def _occ(dz, dy, dx, R, s2z, s2y, s2x):
     inv_sqrt2 = 0.7071067811865476
     val = 0.5 * math.erfc(u * inv_sqrt2) - 0.5 * math.erfc(v * inv_sqrt2)
     # curvature term: tangential PSF variance (trace minus normal) over 2 r, see module notes
-    tang = 0.5 * (s2z + s2y + s2x - s * s)
+    tang = 0.5 * (s2z + s2y + s2x - sn2)
     val -= tang / (s * r * 2.5066282746310002) * (math.exp(-0.5 * u * u) - math.exp(-0.5 * v * v))
     if val < 0.0:
         return 0.0

@@ -1,0 +1,456 @@
+"""Imaging calibration estimated from the stack itself: noise, PSF and grey levels.
+
+Nothing the analysis assumes about the microscope has to come from our own synthesiser.
+
+Noise model. Photon noise makes the variance grow with the grey level; we take
+var(I) = g I + c and measure it from differences of neighbouring voxels along x in flat
+regions of two classes (deep background, deep droplet interior): a difference of two
+independent voxels has twice the voxel variance, and flat regions carry no signal gradient.
+
+PSF and levels from the edge spread. Where a droplet faces the continuous phase and no other
+droplet is within reach of the blur, the image is the blurred step of one sphere,
+I = I_bg + (I_drop - I_bg) occ(x; c, R, Sigma), with occ the closed form used by the annealing
+(``annealing._occ``: Gaussian PSF plus voxel averaging, curvature included) and
+Sigma = diag(s_z^2, s_xy^2, s_xy^2) + diag(d^2)/12. A joint weighted least-squares fit of every
+droplet's centre and radius and of the global (s_z, s_xy, I_bg, I_drop) to these free-surface
+voxels separates the edge width (the PSF) from the edge position (the radius). The lateral
+PSF is taken as symmetric (s_y = s_x), as for any objective with a round pupil. The reduced
+chi^2 of that fit with the measured noise model is the goodness of fit of the droplet image
+model: a PSF that is not Gaussian, or droplets that are not spheres, raise it above 1.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+
+import numba
+import numpy as np
+from scipy import ndimage
+
+from . import StackError
+from .annealing import _occ
+
+
+@dataclass
+class NoiseModel:
+    """Per-voxel noise, var(I) = gain * I + offset (grey levels squared)."""
+
+    gain: float
+    offset: float
+    n_voxels: int
+
+    def sigma(self, grey):
+        """Noise standard deviation at grey level(s) ``grey``."""
+        return np.sqrt(np.maximum(self.gain * np.asarray(grey, float) + self.offset, 0.25))
+
+
+@dataclass
+class PSFEstimate:
+    """Outcome of :func:`estimate_psf`.
+
+    Attributes
+    ----------
+    psf_sigma_um, psf_sigma_se_um : ndarray, shape (3,)
+        [s_z, s_xy, s_xy] and their standard errors (um), from the fit's covariance scaled by
+        its reduced chi^2.
+    background_grey, droplet_grey : float
+        Levels of the edge fit.
+    reduced_chi2 : float
+        Weighted residual sum of squares per degree of freedom with the noise model; ~1 when
+        spheres blurred by a Gaussian explain the free surfaces.
+    n_voxels, n_droplets : int
+        Free-surface voxels and droplets that entered the fit.
+    centres_um, radii_um : ndarray
+        Droplets refined by the same fit (all of them; those without free surface unchanged).
+    """
+
+    psf_sigma_um: np.ndarray
+    psf_sigma_se_um: np.ndarray
+    background_grey: float
+    droplet_grey: float
+    reduced_chi2: float
+    n_voxels: int
+    n_droplets: int
+    centres_um: np.ndarray
+    radii_um: np.ndarray
+
+    def summary(self):
+        d = asdict(self)
+        for k in ("centres_um", "radii_um"):
+            d.pop(k)
+        return {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in d.items()}
+
+
+def estimate_noise_model(stack, levels):
+    """Measure var(I) = g I + c from flat background and flat droplet interiors.
+
+    Parameters
+    ----------
+    stack : Stack
+    levels : detection.GreyLevels
+
+    Returns
+    -------
+    NoiseModel
+        With a single flat class (too little background in a dense packing) the variance is
+        taken constant (g = 0).
+    """
+    img = stack.image.astype(np.float32)
+    smooth = ndimage.gaussian_filter(img, 1.0)
+    # flatness: the smoothed image varies little over a voxel in every direction
+    grad = sum(np.abs(np.gradient(smooth, axis=a)) for a in range(3))
+    contrast = levels.droplet - levels.background
+    flat = grad < 0.05 * contrast
+    classes = (
+        flat & (smooth < levels.background + 0.15 * contrast),
+        flat & (np.abs(smooth - levels.droplet) < 0.1 * contrast),
+    )
+    pts = []
+    for cls in classes:
+        both = cls[:, :, 1:] & cls[:, :, :-1] & (stack.image[:, :, 1:] < 255)
+        n = int(both.sum())
+        if n < 500:
+            continue
+        d = np.diff(img, axis=2)[both]
+        mad = 1.4826 * np.median(np.abs(d - np.median(d)))
+        pts.append((float(np.mean(img[:, :, 1:][both])), float(mad**2 / 2), n))
+    if not pts:
+        return NoiseModel(0.0, float(levels.noise) ** 2, 0)
+    if len(pts) == 1 or abs(pts[1][0] - pts[0][0]) < 5:
+        var = float(np.mean([p[1] for p in pts]))
+        return NoiseModel(0.0, max(var, 0.25), int(sum(p[2] for p in pts)))
+    (i0, v0, n0), (i1, v1, n1) = pts
+    g = max((v1 - v0) / (i1 - i0), 0.0)
+    c = max(v0 - g * i0, 0.0)
+    return NoiseModel(float(g), float(c), int(n0 + n1))
+
+
+@numba.njit(cache=True)
+def _classify(n_edge, n_inside, owner, params, s2, width, vox):
+    """Per voxel: how many droplet edges it lies in (|r - R| < width s_n, s_n the effective
+    sigma along the radial direction), how many droplets it is deep inside, and the last
+    droplet whose edge it lies in."""
+    nz, ny, nx = n_edge.shape
+    dims = (nz, ny, nx)
+    lo = np.empty(3, np.int64)
+    hi = np.empty(3, np.int64)
+    smax = math.sqrt(max(s2[0], max(s2[1], s2[2])))
+    for i in range(params.shape[0]):
+        cz, cy, cx, R = params[i, 0], params[i, 1], params[i, 2], params[i, 3]
+        c = (cz, cy, cx)
+        reach = width * smax
+        for a in range(3):
+            lo[a] = max(0, int(math.floor((c[a] - R - reach) / vox[a] - 0.5)))
+            hi[a] = min(dims[a], int(math.ceil((c[a] + R + reach) / vox[a] + 0.5)) + 1)
+        for iz in range(lo[0], hi[0]):
+            dz = (iz + 0.5) * vox[0] - cz
+            for iy in range(lo[1], hi[1]):
+                dy = (iy + 0.5) * vox[1] - cy
+                for ix in range(lo[2], hi[2]):
+                    dx = (ix + 0.5) * vox[2] - cx
+                    r2 = dz * dz + dy * dy + dx * dx
+                    r = math.sqrt(r2)
+                    sn = math.sqrt(
+                        (dz * dz * s2[0] + dy * dy * s2[1] + dx * dx * s2[2]) / max(r2, 1e-12)
+                    )
+                    u = (r - R) / sn
+                    if u < -width:
+                        n_inside[iz, iy, ix] += 1
+                    elif u < width:
+                        n_edge[iz, iy, ix] += 1
+                        owner[iz, iy, ix] = i
+
+
+@numba.njit(cache=True)
+def _edge_model(flat, owner, params, s2, vox, bg, contrast, ny, nx, out, jac):
+    """Model bg + contrast occ_owner at the selected voxels, and (if jac has rows) its
+    derivatives with respect to the owner's (z, y, x, R) and (ln s_z, ln s_xy, bg, contrast)."""
+    h = 1e-4
+    want = jac.shape[0] > 0
+    for k in range(flat.shape[0]):
+        f = flat[k]
+        i = owner[k]
+        dz = (f // (ny * nx) + 0.5) * vox[0] - params[i, 0]
+        dy = ((f // nx) % ny + 0.5) * vox[1] - params[i, 1]
+        dx = (f % nx + 0.5) * vox[2] - params[i, 2]
+        R = params[i, 3]
+        o = _occ(dz, dy, dx, R, s2[0], s2[1], s2[2])
+        out[k] = bg + contrast * o
+        if not want:
+            continue
+        # moving the centre by +h moves the voxel by -h relative to it
+        jac[k, 0] = contrast * (_occ(dz - h, dy, dx, R, s2[0], s2[1], s2[2]) - o) / h
+        jac[k, 1] = contrast * (_occ(dz, dy - h, dx, R, s2[0], s2[1], s2[2]) - o) / h
+        jac[k, 2] = contrast * (_occ(dz, dy, dx - h, R, s2[0], s2[1], s2[2]) - o) / h
+        jac[k, 3] = contrast * (_occ(dz, dy, dx, R + h, s2[0], s2[1], s2[2]) - o) / h
+        # d/d ln s = 2 s^2 d/d s^2 (the voxel term d^2/12 does not scale)
+        e = 1e-4
+        jac[k, 4] = contrast * (_occ(dz, dy, dx, R, s2[0] + e, s2[1], s2[2]) - o) / e
+        jac[k, 5] = contrast * (_occ(dz, dy, dx, R, s2[0], s2[1] + e, s2[2] + e) - o) / e
+        jac[k, 6] = 1.0
+        jac[k, 7] = o
+
+
+def edge_voxels(stack, centres_um, radii_um, weight, sigma_um, width=2.5):
+    """Voxels whose model depends on exactly one droplet: inside one droplet's edge
+    (|r - R| < ``width`` s_n) and in no other droplet's edge nor deep inside another.
+
+    Returns flat voxel indices and the index of the droplet each belongs to.
+    """
+    vox = np.asarray(stack.voxel_size_um, float)
+    params = np.ascontiguousarray(
+        np.hstack([np.asarray(centres_um, float), np.asarray(radii_um, float)[:, None]])
+    )
+    s2 = np.asarray(sigma_um, float) ** 2 + vox**2 / 12
+    n_edge = np.zeros(stack.shape, np.uint8)
+    n_inside = np.zeros(stack.shape, np.uint8)
+    owner = -np.ones(stack.shape, np.int64)
+    _classify(n_edge, n_inside, owner, params, s2, float(width), vox)
+    flat = np.flatnonzero((n_edge == 1) & (n_inside == 0) & (np.asarray(weight) > 0))
+    return flat, owner.reshape(-1)[flat]
+
+
+def estimate_psf(
+    stack,
+    centres_um,
+    radii_um,
+    levels,
+    weight,
+    noise_model,
+    initial_sigma_um=(0.5, 0.17, 0.17),
+    voxels_per_droplet=1500,
+    min_voxels_per_droplet=200,
+    max_rounds=4,
+    tolerance=0.02,
+    seed=0,
+):
+    """Fit the PSF, the grey levels and every droplet to the voxels near droplet surfaces.
+
+    Parameters
+    ----------
+    stack : Stack
+    centres_um, radii_um : ndarray
+        Detected droplets (start values).
+    levels : detection.GreyLevels
+        Start levels.
+    weight : ndarray of bool or uint8
+        Voxels allowed in the fit (facets, saturated and unexplained voxels excluded).
+    noise_model : NoiseModel
+    initial_sigma_um : sequence of 3 float
+        Start of [s_z, s_xy, s_xy] (um).
+    voxels_per_droplet : int
+        Size of the random subset of edge voxels per droplet (speed: the sigmas' standard
+        errors grow as its inverse square root).
+    min_voxels_per_droplet : int
+        Droplets with fewer single-droplet edge voxels are left out.
+    max_rounds, tolerance : int, float
+        The edge voxels are chosen with the current estimate; refit until the sigmas change
+        by less than ``tolerance`` (relative) or ``max_rounds`` fits.
+
+    Returns
+    -------
+    PSFEstimate
+
+    Raises
+    ------
+    StackError
+        With fewer than 3 droplets that show a free surface.
+    """
+    where = stack.path or "<memory>"
+    c = np.asarray(centres_um, float)
+    r = np.asarray(radii_um, float)
+    if len(r) < 3:
+        raise StackError(
+            f"{where}: {len(r)} droplets; the PSF cannot be estimated from the image, give it "
+            "with --psf-sigma SZ SY SX (um)"
+        )
+    sig = np.asarray(initial_sigma_um, float)
+    bg, contrast = levels.background, levels.droplet - levels.background
+    # the voxels that depend on one droplet only are chosen with the current PSF: iterate
+    # until the estimate no longer changes the selection
+    for _round in range(max_rounds):
+        for _shrink in range(4):
+            try:
+                est = _fit_edges(
+                    stack,
+                    c,
+                    r,
+                    bg,
+                    contrast,
+                    weight,
+                    noise_model,
+                    sig,
+                    voxels_per_droplet,
+                    min_voxels_per_droplet,
+                    seed,
+                )
+                break
+            except StackError:
+                # too wide a guess leaves no voxel that depends on one droplet only
+                if _shrink == 3:
+                    raise
+                sig = 0.7 * sig
+        change = np.max(np.abs(est.psf_sigma_um / sig - 1))
+        sig, c, r = est.psf_sigma_um, est.centres_um, est.radii_um
+        bg, contrast = est.background_grey, est.droplet_grey - est.background_grey
+        if change < tolerance:
+            break
+    est.rounds = _round + 1
+    return est
+
+
+def _fit_edges(
+    stack,
+    c0,
+    r0,
+    bg0,
+    contrast0,
+    weight,
+    noise_model,
+    sig0,
+    voxels_per_droplet,
+    min_voxels_per_droplet,
+    seed,
+):
+    """One joint fit on the single-droplet edge voxels selected with the PSF ``sig0``."""
+    where = stack.path or "<memory>"
+    nd = len(r0)
+    vox = np.asarray(stack.voxel_size_um, float)
+    # a margin: the voxels must cover the edge of the true PSF, not only of the guess
+    flat, owner = edge_voxels(stack, c0, r0, weight, 1.25 * sig0)
+    per = np.bincount(owner, minlength=nd)
+    used = np.flatnonzero(per >= min_voxels_per_droplet)
+    if len(used) < 3:
+        raise StackError(
+            f"{where}: only {len(used)} droplets show a free surface (>= "
+            f"{min_voxels_per_droplet} voxels facing the continuous phase alone); the PSF "
+            "cannot be estimated from the image, give it with --psf-sigma SZ SY SX (um)"
+        )
+    keep = np.isin(owner, used)
+    flat, owner = flat[keep], owner[keep]
+    if len(flat) > voxels_per_droplet * len(used):
+        pick = np.sort(
+            np.random.default_rng(seed).choice(len(flat), voxels_per_droplet * len(used), False)
+        )
+        flat, owner = flat[pick], owner[pick]
+    local = np.searchsorted(used, owner)
+    y = stack.image.reshape(-1)[flat].astype(np.float64)
+    w = 1.0 / noise_model.sigma(y)
+    x = np.concatenate(
+        [
+            np.hstack([c0[used], r0[used, None]]).ravel(),
+            np.log([sig0[0], 0.5 * (sig0[1] + sig0[2])]),
+            [bg0, contrast0],
+        ]
+    )
+    x, chi2_each, cov_global = _levenberg_marquardt(stack, flat, local, len(used), x, y, w)
+    # droplets the sphere model does not explain (merged detections, missed neighbours) would
+    # bend the PSF to fit them: leave out those far above the median misfit, refit once
+    bad = chi2_each > 4 * np.median(chi2_each)
+    if bad.any() and (~bad).sum() >= 3:
+        keep = ~bad[local]
+        good = np.flatnonzero(~bad)
+        remap = -np.ones(len(used), np.int64)
+        remap[good] = np.arange(len(good))
+        flat, local, y, w = flat[keep], remap[local[keep]], y[keep], w[keep]
+        xg = np.concatenate([x[: 4 * len(used)].reshape(-1, 4)[good].ravel(), x[4 * len(used) :]])
+        used = used[good]
+        x, chi2_each, cov_global = _levenberg_marquardt(stack, flat, local, len(used), xg, y, w)
+    nd = len(used)
+    dof = max(len(flat) - len(x), 1)
+    per = np.bincount(local, minlength=nd)
+    chi2 = float(np.sum(chi2_each * per) / dof)
+    se_log = np.sqrt(np.clip(np.diag(cov_global)[:2] * chi2, 0, None))
+    p = x[: 4 * nd].reshape(nd, 4)
+    sz, sxy, bg, contrast = np.exp(x[4 * nd]), np.exp(x[4 * nd + 1]), x[-2], x[-1]
+    centres, radii = c0.copy(), r0.copy()
+    centres[used], radii[used] = p[:, :3], p[:, 3]
+    return PSFEstimate(
+        np.array([sz, sxy, sxy]),
+        np.array([sz * se_log[0], sxy * se_log[1], sxy * se_log[1]]),
+        float(bg),
+        float(bg + contrast),
+        chi2,
+        int(len(flat)),
+        int(nd),
+        centres,
+        radii,
+    )
+
+
+def _levenberg_marquardt(stack, flat, local, nd, x, y, w, max_iterations=40, tolerance=1e-7):
+    """Weighted least squares of the edge model: per-droplet (z, y, x, R) blocks plus four
+    global parameters (ln s_z, ln s_xy, bg, contrast), solved through the Schur complement of
+    the block-diagonal droplet part (the normal matrix is block arrowhead).
+
+    Returns the parameters, each droplet's mean squared weighted residual, and the unscaled
+    covariance of (ln s_z, ln s_xy, bg, contrast).
+    """
+    vox = np.asarray(stack.voxel_size_um, float)
+    ny, nx = stack.shape[1], stack.shape[2]
+    M = len(flat)
+    out = np.empty(M)
+    J = np.empty((M, 8))
+
+    def evaluate(x, want_jac):
+        p = np.ascontiguousarray(x[: 4 * nd].reshape(nd, 4))
+        sz, sxy = np.exp(x[4 * nd]), np.exp(x[4 * nd + 1])
+        s2 = np.array([sz * sz, sxy * sxy, sxy * sxy]) + vox**2 / 12
+        _edge_model(flat, local, p, s2, vox, x[-2], x[-1], ny, nx, out, J if want_jac else J[:0])
+        if want_jac:
+            J[:, 4] *= 2 * sz * sz
+            J[:, 5] *= 2 * sxy * sxy
+            J[:] *= w[:, None]
+        return (y - out) * w
+
+    def normal_equations(r):
+        Jd, Jg = J[:, :4], J[:, 4:]
+        D = np.zeros((nd, 4, 4))
+        B = np.zeros((nd, 4, 4))
+        np.add.at(D, local, Jd[:, :, None] * Jd[:, None, :])
+        np.add.at(B, local, Jd[:, :, None] * Jg[:, None, :])
+        gd = np.zeros((nd, 4))
+        np.add.at(gd, local, Jd * r[:, None])
+        return D, B, Jg.T @ Jg, gd, Jg.T @ r
+
+    def solve(D, B, G, gd, gg, lam):
+        Dl = D + lam * (D * np.eye(4)) + 1e-12 * np.eye(4)
+        Dinv = np.linalg.inv(Dl)
+        DinvB = Dinv @ B
+        Gl = G + lam * np.diag(np.diag(G))
+        schur = Gl - np.einsum("nab,nac->bc", B, DinvB)
+        rhs = gg - np.einsum("nab,na->b", B, np.einsum("nab,nb->na", Dinv, gd))
+        dg = np.linalg.solve(schur, rhs)
+        dd = np.einsum("nab,nb->na", Dinv, gd - np.einsum("nab,b->na", B, dg))
+        return np.concatenate([dd.ravel(), dg]), schur
+
+    r = evaluate(x, True)
+    cost = float(r @ r)
+    lam = 1e-3
+    for _ in range(max_iterations):
+        D, B, G, gd, gg = normal_equations(r)
+        while True:
+            step, _ = solve(D, B, G, gd, gg, lam)
+            # a droplet barely inside the image can be ill-determined: cap its step (um)
+            step[: 4 * nd] = np.clip(step[: 4 * nd], -0.3, 0.3)
+            step[4 * nd : 4 * nd + 2] = np.clip(step[4 * nd : 4 * nd + 2], -0.3, 0.3)
+            r_new = evaluate(x + step, False)
+            cost_new = float(r_new @ r_new)
+            if cost_new <= cost or lam > 1e8:
+                break
+            lam *= 10
+        if cost_new > cost:
+            break
+        x = x + step
+        done = cost - cost_new < tolerance * cost
+        cost = cost_new
+        lam = max(lam / 10, 1e-9)
+        r = evaluate(x, True)
+        if done:
+            break
+    D, B, G, gd, gg = normal_equations(r)
+    _, schur = solve(D, B, G, gd, gg, 0.0)
+    per = np.bincount(local, minlength=nd)
+    chi2_each = np.bincount(local, weights=r * r, minlength=nd) / np.maximum(per, 1)
+    return x, chi2_each, np.linalg.inv(schur)
