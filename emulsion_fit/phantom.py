@@ -107,7 +107,10 @@ ISSUE9_STACK = {
     "seed": 9,
     "box_length_um": 32.0,
     "shape": "truncated_spheres",
-    "volume_fraction": 0.69,
+    # ~700 contacts in the window at the compression of a paper-like emulsion (a looser
+    # packing reaches 700 only with overlaps of tens of nanometres, below any reconstruction)
+    "volume_fraction": 0.78,
+    "mean_radius_um": 3.4,
     "facet_profile": "uniform",
     "facet_thickness_um": 0.3,
     "psf_model": "gaussian",
