@@ -114,3 +114,273 @@ def run_bench(output, quick=False, box_length_um=32.0, seed=1, rows=None):
                 cells[1] = "error: " + r["error"][:60]
             fh.write("| " + " | ".join(cells) + " |\n")
     return results
+
+
+#: imaging conditions of the robustness table (issue 9), none of which the analysis is told
+ROBUSTNESS_RANGES = dict(
+    psf_sigma_z_um=(0.3, 0.7),
+    psf_sigma_xy_um=(0.10, 0.25),
+    background_grey=(20.0, 50.0),
+    droplet_grey=(70.0, 120.0),
+    facet_grey=(150.0, 250.0),
+    facet_thickness_um=(0.15, 0.5),
+    voxel_z_um=(0.2, 0.4),
+    voxel_xy_um=(0.2, 0.4),
+    area_exponent=(0.70, 0.95),
+    area_prefactor=(1.8, 3.2),
+)
+GENERATORS = ("synth", "phantom")
+PHANTOM_PROFILES = ("uniform", "soft_edge", "graded")
+
+
+def robustness_conditions(n_per_generator, seed=0):
+    """A Latin-hypercube sample of :data:`ROBUSTNESS_RANGES` for each generator (seeded).
+
+    The lateral voxel is kept no coarser than the axial one (confocal stacks are never
+    finer along z); phantom rows alternate the film and cycle the facet profiles.
+    """
+    from scipy.stats import qmc
+
+    keys = list(ROBUSTNESS_RANGES)
+    rows = []
+    for g, gen in enumerate(GENERATORS):
+        u = qmc.LatinHypercube(d=len(keys), seed=seed + 101 * g).random(n_per_generator)
+        for k in range(n_per_generator):
+            c = {
+                key: lo + (hi - lo) * u[k, m]
+                for m, (key, (lo, hi)) in enumerate(ROBUSTNESS_RANGES.items())
+            }
+            c["voxel_xy_um"] = min(c["voxel_xy_um"], c["voxel_z_um"])
+            c["generator"] = gen
+            c["seed"] = seed + 1000 * g + k
+            if gen == "phantom":
+                c["film"] = bool(k % 2)
+                c["facet_profile"] = PHANTOM_PROFILES[k % len(PHANTOM_PROFILES)]
+            else:
+                c["film"] = False
+                c["facet_profile"] = "uniform"
+            rows.append({k2: (round(v, 4) if isinstance(v, float) else v) for k2, v in c.items()})
+    return rows
+
+
+def render_condition(c, box_length_um):
+    """The stack and truth of one condition, from its generator."""
+    vox = (c["voxel_z_um"], c["voxel_xy_um"], c["voxel_xy_um"])
+    psf = (c["psf_sigma_z_um"], c["psf_sigma_xy_um"], c["psf_sigma_xy_um"])
+    common = dict(
+        box_length_um=box_length_um,
+        area_prefactor=c["area_prefactor"],
+        area_exponent=c["area_exponent"],
+        voxel_size_um=vox,
+        psf_sigma_um=psf,
+        background_grey=c["background_grey"],
+        droplet_grey=c["droplet_grey"],
+        facet_grey=c["facet_grey"],
+        facet_thickness_um=c["facet_thickness_um"],
+        seed=c["seed"],
+    )
+    if c["generator"] == "phantom":
+        from .phantom import render_phantom
+
+        stack, truth, _ = render_phantom(film=c["film"], facet_profile=c["facet_profile"], **common)
+    else:
+        from .synth import synthesize
+
+        stack, truth, _ = synthesize(**common)
+    # the analysis is not told the PSF: a file attribute would only be compared with it
+    stack.attrs["psf_sigma_um_source"] = "default"
+    return stack, truth
+
+
+def robustness_row(c, box_length_um, fit_options):
+    from .pipeline import fit_stack
+
+    t = time.perf_counter()
+    stack, truth = render_condition(c, box_length_um)
+    row = dict(c, render_s=time.perf_counter() - t)
+    a0, b0 = c["area_prefactor"], c["area_exponent"]
+    t = time.perf_counter()
+    try:
+        r = fit_stack(stack, progress=False, **fit_options)
+    except Exception as exc:  # a row that fails is a result of the table, not a crash
+        row.update(error=f"{type(exc).__name__}: {exc}", wall_time_s=time.perf_counter() - t)
+        return row
+    fa = r.fit_after
+    ci = fa.ci_area_exponent
+    ci_sys = r.checks.get("ci_area_exponent_with_systematic", ci)
+    row.update(
+        n_contacts=fa.n_contacts,
+        b=fa.area_exponent,
+        b_error=fa.area_exponent - b0,
+        b_ci_low=ci[0],
+        b_ci_high=ci[1],
+        b_covered=bool(ci[0] <= b0 <= ci[1]),
+        b_covered_with_systematic=bool(ci_sys[0] <= b0 <= ci_sys[1]),
+        a=fa.area_prefactor,
+        a_rel_error=fa.area_prefactor / a0 - 1,
+        psf_estimate=";".join(f"{v:.3f}" for v in r.calibration.get("psf_sigma_um", [])),
+        sheet_estimate=(r.calibration["facet"] or {}).get("sheet_grey_um")
+        if isinstance(r.calibration.get("facet"), dict)
+        else None,
+        sheet_true=(c["facet_grey"] - c["droplet_grey"]) * c["facet_thickness_um"],
+        warnings=";".join(w["code"] for w in r.warnings),
+        wall_time_s=time.perf_counter() - t,
+        **{f"stage_{k}": v for k, v in r.wall_time_s.items()},
+    )
+    return row
+
+
+def robustness_summary(rows, min_contacts=300, b_tol=0.03, a_tol=0.10):
+    """The issue's figures over rows with at least ``min_contacts`` usable contacts."""
+    ok = [r for r in rows if "error" not in r and r.get("n_contacts", 0) >= min_contacts]
+    if not ok:
+        return dict(rows=len(rows), rows_counted=0)
+    within = [abs(r["b_error"]) <= b_tol and abs(r["a_rel_error"]) <= a_tol for r in ok]
+    outside_unwarned = [r for r, w in zip(ok, within) if not w and not r.get("warnings")]
+    return dict(
+        rows=len(rows),
+        rows_counted=len(ok),
+        within_tolerance=float(np.mean(within)),
+        b_within=float(np.mean([abs(r["b_error"]) <= b_tol for r in ok])),
+        a_within=float(np.mean([abs(r["a_rel_error"]) <= a_tol for r in ok])),
+        b_coverage=float(np.mean([r["b_covered"] for r in ok])),
+        b_coverage_with_systematic=float(np.mean([r["b_covered_with_systematic"] for r in ok])),
+        outside_tolerance_unwarned=len(outside_unwarned),
+        median_wall_time_s=float(np.median([r["wall_time_s"] for r in ok])),
+    )
+
+
+ROBUSTNESS_COLUMNS = [
+    "generator",
+    "seed",
+    "facet_profile",
+    "film",
+    "psf_sigma_z_um",
+    "psf_sigma_xy_um",
+    "voxel_z_um",
+    "voxel_xy_um",
+    "background_grey",
+    "droplet_grey",
+    "facet_grey",
+    "facet_thickness_um",
+    "area_exponent",
+    "b",
+    "b_error",
+    "b_ci_low",
+    "b_ci_high",
+    "b_covered",
+    "b_covered_with_systematic",
+    "area_prefactor",
+    "a",
+    "a_rel_error",
+    "n_contacts",
+    "psf_estimate",
+    "sheet_true",
+    "sheet_estimate",
+    "warnings",
+    "wall_time_s",
+    "render_s",
+    "error",
+]
+
+
+def run_robustness(
+    output, n_per_generator=8, box_length_um=32.0, seed=0, fit_options=None, quick=False
+):
+    """Robustness table over imaging conditions and both generators (``emulsion-fit bench
+    --robustness``). Rows already in ``output``'s CSV are kept (the table resumes)."""
+    import os
+
+    if quick:
+        n_per_generator, box_length_um = min(n_per_generator, 1), min(box_length_um, 20.0)
+    base = output[:-3] if output.endswith(".md") else output
+    done = {}
+    if os.path.exists(base + ".csv"):
+        with open(base + ".csv") as fh:
+            for r in csv.DictReader(fh):
+                done[(r["generator"], r["seed"])] = r
+    rows = []
+    conds = robustness_conditions(n_per_generator, seed)
+    from tqdm import tqdm
+
+    for c in tqdm(conds, desc="robustness", unit="stack"):
+        key = (c["generator"], str(c["seed"]))
+        if key in done:
+            rows.append(_typed(done[key]))
+            continue
+        row = robustness_row(c, box_length_um, fit_options or {})
+        rows.append(row)
+        print(json.dumps(row, default=str), flush=True)
+        _write_robustness(base, rows, box_length_um, seed, cpu_model())
+    return _write_robustness(base, rows, box_length_um, seed, cpu_model())
+
+
+def _typed(r):
+    out = {}
+    for k, v in r.items():
+        if v in ("", None):
+            continue
+        if v in ("True", "False"):
+            out[k] = v == "True"
+            continue
+        try:
+            out[k] = float(v) if any(ch in v for ch in ".e") else int(v)
+        except ValueError:
+            out[k] = v
+    return out
+
+
+def cpu_model():
+    """The host's CPU model (printed with every bench: ratios depend on the host)."""
+    try:
+        with open("/proc/cpuinfo") as fh:
+            for line in fh:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    import platform
+
+    return platform.processor() or "unknown"
+
+
+def _write_robustness(base, rows, box_length_um, seed, cpu):
+    with open(base + ".csv", "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=ROBUSTNESS_COLUMNS, extrasaction="ignore")
+        w.writeheader()
+        for r in rows:
+            w.writerow(r)
+    summary = robustness_summary(rows)
+    with open(base + ".md", "w") as fh:
+        fh.write(
+            f"# emulsion-fit robustness (version {__version__}, box {box_length_um} um, "
+            f"seed {seed}, CPU {cpu})\n\n"
+        )
+        fh.write("```\n" + json.dumps(summary, indent=1) + "\n```\n\n")
+        cols = [
+            "generator",
+            "facet_profile",
+            "film",
+            "psf_sigma_z_um",
+            "psf_sigma_xy_um",
+            "voxel_z_um",
+            "voxel_xy_um",
+            "facet_thickness_um",
+            "area_exponent",
+            "b_error",
+            "b_covered",
+            "a_rel_error",
+            "n_contacts",
+            "warnings",
+            "wall_time_s",
+        ]
+        fh.write("| " + " | ".join(cols) + " |\n|" + "---|" * len(cols) + "\n")
+        for r in rows:
+            cells = []
+            for c in cols:
+                v = r.get(c, "")
+                cells.append(f"{v:.3f}" if isinstance(v, float) else str(v))
+            if "error" in r:
+                cells[-2] = "error: " + str(r["error"])[:80]
+            fh.write("| " + " | ".join(cells) + " |\n")
+    return rows, summary

@@ -112,9 +112,8 @@ def estimate_noise_model(stack, levels):
         n = int(both.sum())
         if n < 500:
             continue
-        d = np.diff(img, axis=2)[both]
-        mad = 1.4826 * np.median(np.abs(d - np.median(d)))
-        pts.append((float(np.mean(img[:, :, 1:][both])), float(mad**2 / 2), n))
+        d = np.diff(img, axis=2)[both].astype(np.float64)
+        pts.append((float(np.mean(img[:, :, 1:][both])), _clipped_variance(d) / 2, n))
     if not pts:
         return NoiseModel(0.0, float(levels.noise) ** 2, 0)
     if len(pts) == 1 or abs(pts[1][0] - pts[0][0]) < 5:
@@ -124,6 +123,19 @@ def estimate_noise_model(stack, levels):
     g = max((v1 - v0) / (i1 - i0), 0.0)
     c = max(v0 - g * i0, 0.0)
     return NoiseModel(float(g), float(c), int(n0 + n1))
+
+
+def _clipped_variance(d, n_sigma=4.0, rounds=3):
+    """Variance of ``d`` after iterative clipping at ``n_sigma``, corrected for the clip.
+
+    Not the median absolute deviation: differences of 8-bit grey levels are integers, and
+    their MAD moves in steps of one grey level (a 10 % bias at sigma ~ 3)."""
+    keep = np.ones(len(d), bool)
+    for _ in range(rounds):
+        m, s = d[keep].mean(), d[keep].std()
+        keep = np.abs(d - m) <= n_sigma * max(s, 0.5)
+    # a Gaussian clipped at 4 sigma keeps 99.94 % of its variance
+    return float(d[keep].var() / 0.9989)
 
 
 @numba.njit(cache=True)
@@ -316,7 +328,6 @@ def _fit_edges(
     """One joint fit on the single-droplet edge voxels selected with the PSF ``sig0``."""
     where = stack.path or "<memory>"
     nd = len(r0)
-    vox = np.asarray(stack.voxel_size_um, float)
     # a margin: the voxels must cover the edge of the true PSF, not only of the guess
     flat, owner = edge_voxels(stack, c0, r0, weight, 1.25 * sig0)
     per = np.bincount(owner, minlength=nd)
@@ -336,7 +347,10 @@ def _fit_edges(
         flat, owner = flat[pick], owner[pick]
     local = np.searchsorted(used, owner)
     y = stack.image.reshape(-1)[flat].astype(np.float64)
-    w = 1.0 / noise_model.sigma(y)
+    # variances from the smoothed image: weights from the noisy values themselves would
+    # favour voxels whose noise is low and bias the fit (Neyman's chi^2)
+    smooth = ndimage.gaussian_filter(stack.image.astype(np.float32), 1.0).reshape(-1)[flat]
+    w = 1.0 / noise_model.sigma(smooth)
     x = np.concatenate(
         [
             np.hstack([c0[used], r0[used, None]]).ravel(),
@@ -454,3 +468,142 @@ def _levenberg_marquardt(stack, flat, local, nd, x, y, w, max_iterations=40, tol
     per = np.bincount(local, minlength=nd)
     chi2_each = np.bincount(local, weights=r * r, minlength=nd) / np.maximum(per, 1)
     return x, chi2_each, np.linalg.inv(schur)
+
+
+#: trial scales of the facet areas for the shape fit of :func:`calibrate_facet_sheet`
+AREA_SCALES = (0.5, 0.71, 1.0, 1.41, 2.0)
+
+
+@dataclass
+class FacetCalibration:
+    """Sheet brightness S = (I_facet - I_drop) t of the facets, measured on the stack.
+
+    Attributes
+    ----------
+    sheet_grey_um, sheet_se_grey_um : float
+        S and its standard error (grey levels x um).
+    assumed_sheet_grey_um : float
+        S the areas were measured with before the calibration.
+    n_facets : int
+        Laterally resolved facets that entered the median.
+    log_ratio_spread : float
+        Robust standard deviation of ln(A_integrated / A_shape) over those facets: a few
+        tenths when the facets are discs; much more when the shape model does not hold.
+    """
+
+    sheet_grey_um: float
+    sheet_se_grey_um: float
+    assumed_sheet_grey_um: float
+    n_facets: int
+    log_ratio_spread: float
+
+    def summary(self):
+        return asdict(self)
+
+
+def resolved_facets(stack, contacts, min_resolution=2.0, min_significance=20.0):
+    """Facets whose radius exceeds ``min_resolution`` times the widest in-plane blur, bright
+    far above the noise, inside the image and unsaturated: their in-plane extent is seen."""
+    from .reconstruction import effective_sigma_um
+
+    sig2 = effective_sigma_um(stack.psf_sigma_um, stack.voxel_size_um) ** 2
+    n = contacts.normals
+    in_plane = sig2[1:].max() + (sig2[0] - sig2[1:].max()) * (1 - n[:, 0] ** 2)
+    radius = np.sqrt(np.clip(contacts.area_mea_um2, 0, None) / np.pi)
+    return (
+        contacts.inside
+        & ~contacts.saturated
+        & (contacts.significance >= min_significance)
+        & (radius >= min_resolution * np.sqrt(in_plane))
+    )
+
+
+def calibrate_facet_sheet(
+    stack,
+    contacts,
+    image_model,
+    facet_contrast_grey,
+    thickness_um,
+    sheet_grey_um,
+    min_facets=8,
+    **selection,
+):
+    """Measure the facets' sheet brightness from the shapes of the laterally resolved ones.
+
+    The integrated estimator gives A_int = E / S with E the facet's integrated excess
+    brightness: its scale rests on S. For a facet whose in-plane extent is resolved, the
+    extent itself gives the area: discs of areas lambda A_int (``AREA_SCALES``) are rendered
+    and matched to the residual image, and the best lambda (a parabola through the matched
+    filter's explained variance in ln lambda) gives A_shape = lambda A_int, whatever the
+    brightness. Then S = S_assumed median(A_int / A_shape).
+
+    Parameters
+    ----------
+    stack : Stack
+    contacts : contacts.Contacts
+        Areas measured with ``sheet_grey_um``.
+    image_model : ndarray, float32
+        Spheres plus every facet at its measured area (grey levels).
+    facet_contrast_grey, thickness_um : float
+        The facet model the areas were measured with (I_facet - I_drop, and thickness).
+    sheet_grey_um : float
+        S_assumed = facet_contrast_grey * thickness_um.
+    min_facets : int
+        Fewer resolved facets give no calibration (None).
+    **selection
+        Passed to :func:`resolved_facets`.
+
+    Returns
+    -------
+    FacetCalibration or None
+    """
+    from .contacts import match_facets, subset
+    from .reconstruction import render_facets
+
+    big = resolved_facets(stack, contacts, **selection)
+    if big.sum() < min_facets:
+        return None
+    sub = subset(contacts, big)
+    area = sub.area_mea_um2
+
+    def template(scale):
+        return facet_contrast_grey * render_facets(
+            stack.shape,
+            stack.voxel_size_um,
+            stack.psf_sigma_um,
+            sub.points_um,
+            sub.normals,
+            scale * area,
+            thickness_um,
+        )
+
+    own = template(1.0)
+    # each resolved facet's own signal back into the residual, its neighbours' left out
+    resid = stack.image.astype(np.float32) - image_model + own
+    scores = []
+    for s in AREA_SCALES:
+        t = own if s == 1.0 else template(s)
+        rt, tt = match_facets(stack, sub, resid, t)
+        scores.append(rt**2 / np.maximum(tt, 1e-12))
+    scores = np.array(scores)
+    x = np.log(AREA_SCALES)
+    best = np.argmax(scores, axis=0)
+    interior = (best > 0) & (best < len(AREA_SCALES) - 1)
+    k = np.clip(best, 1, len(AREA_SCALES) - 2)
+    cols = np.arange(len(area))
+    y0, y1, y2 = scores[k - 1, cols], scores[k, cols], scores[k + 1, cols]
+    h = x[1] - x[0]
+    curv = y0 - 2 * y1 + y2
+    shift = np.where(curv < 0, 0.5 * h * (y0 - y2) / np.where(curv < 0, curv, -1), 0.0)
+    log_scale = x[k] + np.clip(shift, -h, h)
+    # a best scale at the end of the grid is not bracketed: that facet is not a resolved disc
+    log_ratio = -log_scale[interior]
+    if len(log_ratio) < min_facets:
+        return None
+    med = float(np.median(log_ratio))
+    spread = float(1.4826 * np.median(np.abs(log_ratio - med)))
+    se = 1.2533 * spread / np.sqrt(len(log_ratio))
+    sheet = sheet_grey_um * np.exp(med)
+    return FacetCalibration(
+        float(sheet), float(sheet * se), float(sheet_grey_um), int(len(log_ratio)), spread
+    )

@@ -88,6 +88,8 @@ def _fit_options(args):
         min_xi_um=args.min_xi_um,
         facet_grey=args.facet_grey,
         facet_thickness_um=args.facet_thickness_um,
+        psf_sigma_um=tuple(args.psf_sigma) if args.psf_sigma else None,
+        area_estimator=args.area_estimator,
         method=args.method,
         deming_ratio=args.deming_ratio,
         n_bootstrap=args.bootstrap,
@@ -143,7 +145,60 @@ def format_report(law):
         f"force law: f = {law['force_prefactor']:.4f} sigma R^{law['radius_exponent']:.3f} "
         f"xi^{law['force_exponent']:.3f} (lengths in um)"
     )
+    lines += _calibration_lines(r.get("calibration", {}))
+    split = r.get("checks", {}).get("orientation_split")
+    if split:
+        lines.append(
+            f"check: b from facets facing z {split['b_z']:.3f} (N = {split['n_z']}), facing the "
+            f"image plane {split['b_plane']:.3f} (N = {split['n_plane']}): "
+            f"{split['sigmas']:.1f} sigma apart"
+        )
+    ratio = r.get("checks", {}).get("contact_residual_ratio")
+    if ratio is not None:
+        lines.append(f"check: residual around contacts / inside droplets = {ratio:.2f}")
+    ci_sys = r.get("checks", {}).get("ci_area_exponent_with_systematic")
+    if ci_sys:
+        lines.append(f"b with the orientation systematic: [{ci_sys[0]:.3f}, {ci_sys[1]:.3f}]")
+    stages = ", ".join(f"{k[:-2]} {v:.0f} s" for k, v in r.get("wall_time_s", {}).items())
+    lines.append(f"time: {stages}")
+    for w in r.get("warnings", []):
+        lines.append(f"WARNING [{w['code']}]: {w['message']}")
     return "\n".join(lines)
+
+
+def _calibration_lines(cal):
+    if not cal:
+        return []
+    psf = cal.get("psf_fit")
+    if cal.get("psf_source") == "estimated" and psf:
+        se = psf["psf_sigma_se_um"]
+        line = (
+            f"PSF estimated from {psf['n_droplets']} droplet edges: sigma_z "
+            f"{psf['psf_sigma_um'][0]:.3f} +- {se[0]:.3f}, sigma_xy {psf['psf_sigma_um'][1]:.3f} "
+            f"+- {se[1]:.3f} um (reduced chi^2 {psf['reduced_chi2']:.2f})"
+        )
+    else:
+        line = f"PSF given: {cal.get('psf_sigma_um')} um"
+    if cal.get("psf_stated_source") not in (None, "default"):
+        line += f"; the file states {cal['psf_stated_um']} um"
+    out = [line]
+    nm = cal.get("noise_model")
+    if nm:
+        out.append(
+            f"noise: var = {nm['gain']:.3f} I + {nm['offset_grey2']:.2f} (grey^2); levels "
+            f"background {cal['grey_levels'][0]:.1f}, droplets {cal['grey_levels'][1]:.1f}"
+        )
+    f = cal.get("facet")
+    sheet = (cal["facet_grey"] - cal["grey_levels"][1]) * cal["facet_thickness_um"]
+    if isinstance(f, dict):
+        out.append(
+            f"facets ({cal['facet_source']}): sheet brightness {f['sheet_grey_um']:.1f} +- "
+            f"{f['sheet_se_grey_um']:.1f} grey um from {f['n_facets']} resolved facets "
+            f"(spread {f['log_ratio_spread']:.2f}); used {sheet:.1f} grey um"
+        )
+    else:
+        out.append(f"facets ({cal.get('facet_source')}): {f}; used {sheet:.1f} grey um")
+    return out
 
 
 def cmd_fit(args):
@@ -151,7 +206,7 @@ def cmd_fit(args):
     from .pipeline import fit_stack, law_dict, write_results
     from .stack_io import file_sha256, read_stack
 
-    stack = read_stack(args.stack, voxel_size_um=args.voxel_size, psf_sigma_um=args.psf_sigma)
+    stack = read_stack(args.stack, voxel_size_um=args.voxel_size)
     result = fit_stack(stack, progress=not args.no_progress, **_fit_options(args))
     law = law_dict(result, os.path.abspath(args.stack), file_sha256(args.stack))
     results = args.results or _results_path(args.output)
@@ -250,6 +305,19 @@ def cmd_plot(args):
 def cmd_bench(args):
     from .bench import run_bench
 
+    if args.robustness:
+        from .bench import run_robustness
+
+        _rows, summary = run_robustness(
+            args.output,
+            n_per_generator=args.stacks_per_generator,
+            box_length_um=args.box_length_um,
+            seed=args.seed,
+            quick=args.quick,
+            fit_options=dict(n_sweeps=args.sweeps) if args.sweeps is not None else None,
+        )
+        print(json.dumps(summary, indent=1))
+        return
     run_bench(args.output, quick=args.quick, box_length_um=args.box_length_um, seed=args.seed)
 
 
@@ -303,7 +371,8 @@ def build_parser():
         type=_positive("psf-sigma"),
         nargs=3,
         metavar=("SZ", "SY", "SX"),
-        help="Gaussian PSF sigmas in um (default: file attribute, else 0.5 0.17 0.17)",
+        help="Gaussian PSF sigmas in um; default: estimated from the droplets' free surfaces "
+        "(a PSF the file states is only compared with the estimate)",
     )
     f.add_argument("--sweeps", type=int, default=60, help="annealing sweeps (default 60)")
     f.add_argument(
@@ -318,8 +387,24 @@ def build_parser():
         default=5.0,
         help="log-log methods only: keep facets with A_mea >= this many noise sigmas",
     )
-    f.add_argument("--facet-grey", type=_positive("facet-grey"), default=210.0)
-    f.add_argument("--facet-thickness-um", type=_positive("facet-thickness-um"), default=0.4)
+    f.add_argument(
+        "--facet-grey",
+        type=_positive("facet-grey"),
+        help="facet grey level (8-bit); default: the facets' sheet brightness is estimated "
+        "from the laterally resolved facets",
+    )
+    f.add_argument(
+        "--facet-thickness-um",
+        type=_positive("facet-thickness-um"),
+        help="facet thickness of the template (um, default 0.4)",
+    )
+    f.add_argument(
+        "--area-estimator",
+        choices=["matched", "integral"],
+        default="matched",
+        help="matched: integral then matched filter (default); integral: the excess "
+        "brightness integral alone (no facet shape assumed)",
+    )
     f.add_argument(
         "--method",
         choices=["effective_variance", "moment", "deming", "ols"],
@@ -360,6 +445,13 @@ def build_parser():
     b.add_argument("--quick", action="store_true", help="small stacks, a few rows")
     b.add_argument("--box-length-um", type=_positive("box-length-um"), default=32.0)
     b.add_argument("--seed", type=int, default=1)
+    b.add_argument(
+        "--robustness",
+        action="store_true",
+        help="robustness table over imaging conditions and both generators (synth, phantom)",
+    )
+    b.add_argument("--stacks-per-generator", type=int, default=8)
+    b.add_argument("--sweeps", type=int, help="annealing sweeps of the robustness fits")
     b.set_defaults(func=cmd_bench)
     return p
 

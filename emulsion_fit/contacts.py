@@ -349,3 +349,14 @@ def measure_contacts(
         normals,
         rc,
     )
+
+
+def subset(contacts, mask):
+    """The contacts selected by a boolean mask (every per-contact array cut alike)."""
+    from dataclasses import fields
+
+    out = {}
+    for f in fields(contacts):
+        v = getattr(contacts, f.name)
+        out[f.name] = v[mask] if isinstance(v, np.ndarray) else v
+    return Contacts(**out)

@@ -901,7 +901,9 @@ def _rasterise(
                 yin = zin and win_lo[1] <= iy < win_hi[1]
                 for ix in range(ix0, ix1 + 1):
                     x2 = origin[2] + ix * hs[2] - c2
-                    if _shape_f(x0, x1, x2, rad, lo_e, hi_e, kinds, tab, k, half_film) < 0.0:
+                    # <= : a sample exactly on a face between two droplets belongs to both
+                    # (same value), not to neither (a spurious dark sheet on the face)
+                    if _shape_f(x0, x1, x2, rad, lo_e, hi_e, kinds, tab, k, half_film) <= 0.0:
                         obj[iz, iy, ix] = value
                         n_all[a] += 1
                         if yin and win_lo[2] <= ix < win_hi[2]:

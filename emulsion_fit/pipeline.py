@@ -8,19 +8,28 @@ detected droplets ("before annealing", Fig. 2 inset) and with the annealed dropl
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import time
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from . import StackError, __version__
-from .annealing import anneal, polish_exact, radius_bias_um
+from . import StackError, __version__, diagnostics
+from .annealing import anneal, polish_exact, radius_bias_um, weight_map
+from .calibration import calibrate_facet_sheet, estimate_noise_model, estimate_psf
 from .contacts import Contacts, measure_contacts
 from .detection import detect_droplets, estimate_grey_levels
 from .fit import fit_power_law
 from .lawfile import law_from_fit
 from .reconstruction import render_facets, render_image_model
+
+#: facet model the areas are first measured with when the stack's calibration is estimated
+FACET_GREY_START = 210.0
+FACET_THICKNESS_START_UM = 0.4
+
+#: ``matched``: plain integral, then the matched filter; ``integral``: plain integral only
+AREA_ESTIMATORS = ("matched", "integral")
 
 DEFAULT_OPTIONS = dict(
     n_sweeps=60,
@@ -28,8 +37,10 @@ DEFAULT_OPTIONS = dict(
     temperature_end=0.05,
     change_tolerance=0.05,
     min_significance=5.0,
-    facet_grey=210.0,
-    facet_thickness_um=0.4,
+    facet_grey=None,
+    facet_thickness_um=None,
+    psf_sigma_um=None,
+    area_estimator="matched",
     method="effective_variance",
     min_xi_um=0.05,
     deming_ratio=1.0,
@@ -69,6 +80,9 @@ class StackFit:
     polish_history: list = field(default_factory=list)
     wall_time_s: dict = field(default_factory=dict)
     counts: dict = field(default_factory=dict)
+    calibration: dict = field(default_factory=dict)
+    checks: dict = field(default_factory=dict)
+    warnings: list = field(default_factory=list)
 
 
 def _select(contacts, opt, extra=None):
@@ -169,6 +183,7 @@ def _measure(
             f"droplet grey level {bg + contrast:.1f}"
         )
     model = (bg + contrast * occ).astype(np.float32)
+    image_model = model
     # integrate only deep inside the union (occ > inner_occupancy): there a radius error of a
     # few nm does not change the model, whereas on the droplet surfaces that cross a cylinder it
     # changes the integral by contrast * dR * surface ~ 0.1 um^2 per 5 nm
@@ -213,6 +228,7 @@ def _measure(
             tt = np.where(seen, tt, 1.0)
             con.area_mea_um2 = np.where(seen, a_model * (1.0 + rt / tt), con.area_mea_um2)
             con.area_sigma_um2 = np.where(seen, a_model * noise / np.sqrt(tt), np.inf)
+            image_model = model + fac_grey
             continue
         # fraction of each facet's blurred signal that the inner mask keeps (model facets)
         zero = np.zeros(stack.shape, np.float32)
@@ -229,7 +245,131 @@ def _measure(
         prev = np.where(ok, con.area_mea_um2, 0.0)
         con.area_mea_um2 = prev + upd.area_mea_um2 / capture
         con.area_sigma_um2 = upd.area_sigma_um2 / capture
-    return con, (float(bg), float(contrast))
+        image_model = model + fac_grey
+    return con, (float(bg), float(contrast)), image_model
+
+
+def _calibrate_psf(stack, levels, centres_um, radii_um, opt):
+    """The PSF given (``psf_sigma_um``) or estimated from the droplets' free surfaces.
+
+    Returns the stack carrying that PSF, the calibration record, and the droplets to start
+    the annealing from (refined by the edge fit when the PSF was estimated).
+    """
+    stated = stack.attrs.get("psf_sigma_um_source", "default")
+    noise = estimate_noise_model(stack, levels)
+    record = dict(
+        noise_model=dict(gain=noise.gain, offset_grey2=noise.offset, n_voxels=noise.n_voxels),
+        psf_stated_um=[float(v) for v in stack.psf_sigma_um],
+        psf_stated_source=stated,
+    )
+    given = opt["psf_sigma_um"] is not None
+    if given:
+        stack = dataclasses.replace(stack, psf_sigma_um=np.asarray(opt["psf_sigma_um"], float))
+        record.update(
+            psf_source="given",
+            psf_given_um=[float(v) for v in stack.psf_sigma_um],
+            psf_sigma_um=[float(v) for v in stack.psf_sigma_um],
+        )
+    from .annealing import model_sum, unexplained_mask
+
+    weight = weight_map(stack, levels).astype(bool)
+    S = model_sum(stack.shape, centres_um, radii_um, stack.voxel_size_um, stack.psf_sigma_um)
+    bg, contrast = levels.background, levels.droplet - levels.background
+    weight &= ~unexplained_mask(S, stack.image, bg, contrast)
+    try:
+        est = estimate_psf(
+            stack,
+            centres_um,
+            radii_um,
+            levels,
+            weight,
+            noise,
+            initial_sigma_um=stack.psf_sigma_um,
+            seed=opt["seed"],
+        )
+    except StackError:
+        if not given:
+            raise
+        # a given PSF is only checked against the image: no free surface, no check
+        record["psf_fit"] = None
+        return stack, record, centres_um, radii_um
+    record["psf_fit"] = est.summary()
+    if given:
+        return stack, record, centres_um, radii_um
+    record.update(psf_source="estimated", psf_sigma_um=est.summary()["psf_sigma_um"])
+    stack = dataclasses.replace(stack, psf_sigma_um=est.psf_sigma_um)
+    return stack, record, est.centres_um, est.radii_um
+
+
+def _refine_psf(stack, levels, anneal_result, record, opt):
+    """Second PSF estimate, from the annealed droplets; the first one stays in the record."""
+    from .calibration import NoiseModel
+
+    nm = record["noise_model"]
+    est = estimate_psf(
+        stack,
+        anneal_result.centres_um,
+        anneal_result.radii_um,
+        levels,
+        anneal_result.weight,
+        NoiseModel(nm["gain"], nm["offset_grey2"], nm["n_voxels"]),
+        initial_sigma_um=stack.psf_sigma_um,
+        seed=opt["seed"],
+    )
+    record["psf_fit_detected"] = record["psf_fit"]
+    record["psf_fit"] = est.summary()
+    record["psf_sigma_um"] = est.summary()["psf_sigma_um"]
+    return dataclasses.replace(stack, psf_sigma_um=est.psf_sigma_um)
+
+
+def _facet_start(opt):
+    """Facet grey level and thickness to measure with: given, or the start of the calibration."""
+    grey = opt["facet_grey"] if opt["facet_grey"] is not None else FACET_GREY_START
+    thickness = (
+        opt["facet_thickness_um"]
+        if opt["facet_thickness_um"] is not None
+        else FACET_THICKNESS_START_UM
+    )
+    return float(grey), float(thickness)
+
+
+def _calibrate_facets(stack, contacts, image_model, levels, facet_grey, thickness, record):
+    """Sheet brightness from the resolved facets; the facet grey level that gives it at the
+    template thickness (only their product S enters the areas). Records it in ``record``."""
+    droplet = levels[0] + levels[1]
+    sheet0 = (facet_grey - droplet) * thickness
+    cal = calibrate_facet_sheet(
+        stack, contacts, image_model, facet_grey - droplet, thickness, sheet0
+    )
+    record["facet"] = cal.summary() if cal is not None else "not enough resolved facets"
+    record["facet_source"] = "estimated" if cal is not None else "assumed"
+    if cal is None:
+        return facet_grey
+    return droplet + cal.sheet_grey_um / thickness
+
+
+def _model_checks(
+    stack, contacts, selected, image_model, weight, centres, radii, calibration, fit_kw
+):
+    """The numbers of ``diagnostics`` and the warnings they raise."""
+    from .calibration import NoiseModel
+    from .contacts import facet_cylinder_mask
+
+    nm = calibration["noise_model"]
+    noise = NoiseModel(nm["gain"], nm["offset_grey2"], nm["n_voxels"])
+    bg, drop = calibration["grey_levels"]
+    inner = image_model > bg + 0.5 * (drop - bg)
+    cylinders = facet_cylinder_mask(stack, centres, radii)
+    checks = dict(
+        contact_residual_ratio=diagnostics.contact_residual_ratio(
+            stack, image_model, noise, weight.astype(bool), cylinders, inner
+        ),
+        orientation_split=diagnostics.orientation_split(
+            contacts, selected, dict(fit_kw, n_bootstrap=min(fit_kw["n_bootstrap"], 300))
+        ),
+    )
+    warnings = diagnostics.calibration_warnings(calibration) + diagnostics.result_warnings(checks)
+    return checks, warnings
 
 
 def fit_stack(stack, progress=True, **options):
@@ -259,6 +399,10 @@ def fit_stack(stack, progress=True, **options):
     where = stack.path or "<memory>"
     if not (0 < opt["change_tolerance"] <= 1):
         raise StackError(f"{where}: change_tolerance={opt['change_tolerance']} must be in (0, 1]")
+    if opt["area_estimator"] not in AREA_ESTIMATORS:
+        raise StackError(
+            f"{where}: area_estimator={opt['area_estimator']!r}; allowed {list(AREA_ESTIMATORS)}"
+        )
     times = {}
     t = time.perf_counter()
     levels = estimate_grey_levels(stack)
@@ -279,19 +423,19 @@ def fit_stack(stack, progress=True, **options):
         )
 
     t = time.perf_counter()
-    from .annealing import weight_map
+    stack, calibration, c_start, r_start = _calibrate_psf(stack, levels, c0, r0, opt)
+    times["psf_s"] = time.perf_counter() - t
 
-    w0 = weight_map(stack, levels)
-    before, levels_before = _measure(
-        stack, c0, r0, w0, levels.noise, opt["facet_grey"], opt["facet_thickness_um"]
+    facet_grey, thickness = _facet_start(opt)
+    measure = dict(
+        noise=levels.noise,
+        facet_thickness_um=thickness,
+        matched_rounds=2 if opt["area_estimator"] == "matched" else 0,
     )
-    sel_before = _select(before, opt)
-    times["contacts_before_s"] = time.perf_counter() - t
-
     res = anneal(
         stack,
-        c0,
-        r0,
+        c_start,
+        r_start,
         levels,
         n_sweeps=opt["n_sweeps"],
         temperature_start=opt["temperature_start"],
@@ -300,6 +444,11 @@ def fit_stack(stack, progress=True, **options):
         progress=progress,
     )
     times["annealing_s"] = res.wall_time_s
+    if calibration["psf_source"] == "estimated":
+        # the annealed droplets are better starts than the detected ones: refit the PSF on them
+        t = time.perf_counter()
+        stack = _refine_psf(stack, levels, res, calibration, opt)
+        times["psf_s"] += time.perf_counter() - t
     # Gauss-Newton polish against the exact forward model, first spheres only, then with the
     # measured facets in the model (their blurred tails otherwise pull the droplets together)
     t = time.perf_counter()
@@ -311,15 +460,16 @@ def fit_stack(stack, progress=True, **options):
         c1, r1, h = polish_exact(stack, c1, r1, res.weight, n_iterations=opt["polish_iterations"])
         polish_hist += h
         for _ in range(opt["facet_rounds"]):
-            prov, _lv = _measure(
-                stack,
-                c1,
-                r1,
-                res.weight,
-                levels.noise,
-                opt["facet_grey"],
-                opt["facet_thickness_um"],
+            prov, lv, image_model = _measure(
+                stack, c1, r1, res.weight, facet_grey=facet_grey, **measure
             )
+            if calibration.get("facet") is None and opt["facet_grey"] is None:
+                facet_grey = _calibrate_facets(
+                    stack, prov, image_model, lv, facet_grey, thickness, calibration
+                )
+                prov, lv, image_model = _measure(
+                    stack, c1, r1, res.weight, facet_grey=facet_grey, **measure
+                )
             ok = prov.area_mea_um2 > 0
             c1, r1, h, cov = polish_exact(
                 stack,
@@ -329,8 +479,8 @@ def fit_stack(stack, progress=True, **options):
                 n_iterations=opt["polish_iterations"],
                 facet_pairs=prov.pairs[ok],
                 facet_areas_um2=prov.area_mea_um2[ok],
-                facet_grey=opt["facet_grey"],
-                facet_thickness_um=opt["facet_thickness_um"],
+                facet_grey=facet_grey,
+                facet_thickness_um=thickness,
                 return_covariance=True,
             )
             polish_hist += h
@@ -339,9 +489,32 @@ def fit_stack(stack, progress=True, **options):
         r1 = r1 - bias
     times["polish_s"] = time.perf_counter() - t
     t = time.perf_counter()
-    after, levels_after = _measure(
-        stack, c1, r1, res.weight, levels.noise, opt["facet_grey"], opt["facet_thickness_um"]
+    after, levels_after, image_model = _measure(
+        stack, c1, r1, res.weight, facet_grey=facet_grey, **measure
     )
+    if calibration.get("facet") is None and opt["facet_grey"] is None:
+        facet_grey = _calibrate_facets(
+            stack, after, image_model, levels_after, facet_grey, thickness, calibration
+        )
+        after, levels_after, image_model = _measure(
+            stack, c1, r1, res.weight, facet_grey=facet_grey, **measure
+        )
+    elif opt["facet_grey"] is not None:
+        # a given facet grey level is checked against the resolved facets, not replaced
+        _calibrate_facets(
+            stack, after, image_model, levels_after, facet_grey, thickness, calibration
+        )
+        calibration["facet_source"] = "given"
+    calibration["grey_levels"] = [levels_after[0], levels_after[0] + levels_after[1]]
+    calibration["facet_grey"] = float(facet_grey)
+    calibration["facet_thickness_um"] = float(thickness)
+    times["contacts_after_s"] = time.perf_counter() - t
+    t = time.perf_counter()
+    # the detected droplets measured with the same imaging calibration (paper, Fig. 2 inset)
+    w0 = weight_map(stack, levels)
+    before, _lv, _m = _measure(stack, c0, r0, w0, facet_grey=facet_grey, **measure)
+    sel_before = _select(before, opt)
+    times["contacts_before_s"] = time.perf_counter() - t
     dr = np.abs(r1 - r0) / r0
     dx = np.linalg.norm(c1 - c0, axis=1) / r0
     stable = (dr < opt["change_tolerance"]) & (dx < opt["change_tolerance"])
@@ -392,6 +565,19 @@ def fit_stack(stack, progress=True, **options):
         sigma_area_cal_um2=sigma_cal[sel_after],
         **fit_kw,
     )
+    t = time.perf_counter()
+    checks, warnings = _model_checks(
+        stack, after, sel_after, image_model, res.weight, c1, r1, calibration, fit_kw
+    )
+    if any(w["code"] == "orientation_split" for w in warnings):
+        # the two orientations' disagreement is a systematic error of b: widen by half of it
+        half = np.diff(fit_after.ci_area_exponent)[0] / 2
+        total = np.hypot(half, checks["orientation_split"]["difference"] / 2)
+        checks["ci_area_exponent_with_systematic"] = [
+            fit_after.area_exponent - total,
+            fit_after.area_exponent + total,
+        ]
+    times["checks_s"] = time.perf_counter() - t
     fit_before = None
     if sel_before.sum() >= 5:
         try:  # the comparison must not cost the law: a degenerate fit before annealing is None
@@ -425,6 +611,9 @@ def fit_stack(stack, progress=True, **options):
         polish_hist,
         times,
         counts,
+        calibration,
+        checks,
+        warnings,
     )
 
 
@@ -445,6 +634,9 @@ def law_dict(result, input_file, input_sha256):
             noise=result.levels.noise,
         ),
         wall_time_s=result.wall_time_s,
+        calibration=result.calibration,
+        checks=result.checks,
+        warnings=result.warnings,
     )
     if fb is not None:
         report["annealing_effect"] = dict(

@@ -136,6 +136,8 @@ def read_stack(path, voxel_size_um=None, psf_sigma_um=None):
         raise StackError(f"{path}: no such file")
     ext = os.path.splitext(path)[1].lower()
     attrs = {}
+    if psf_sigma_um is not None:
+        attrs["psf_sigma_um_source"] = "argument"
     if ext in (".h5", ".hdf5"):
         import h5py
 
@@ -156,9 +158,10 @@ def read_stack(path, voxel_size_um=None, psf_sigma_um=None):
                     for src in (f["image"].attrs, f.attrs):
                         if "psf_sigma_um" in src:
                             psf_sigma_um = src["psf_sigma_um"]
+                            attrs["psf_sigma_um_source"] = "file"
                             break
                 for k, v in f.attrs.items():
-                    attrs[k] = v
+                    attrs.setdefault(k, v)
         except OSError as exc:
             raise StackError(f"{path}: not a readable HDF5 file ({exc})") from None
     elif ext in (".tif", ".tiff"):
@@ -173,6 +176,7 @@ def read_stack(path, voxel_size_um=None, psf_sigma_um=None):
         raise StackError(f"{path}: unknown extension {ext!r}; expected .h5, .hdf5, .tif or .tiff")
     if psf_sigma_um is None:
         psf_sigma_um = DEFAULT_PSF_SIGMA_UM
+        attrs["psf_sigma_um_source"] = "default"
     return Stack(np.ascontiguousarray(image), voxel_size_um, psf_sigma_um, path=path, attrs=attrs)
 
 

@@ -1,0 +1,203 @@
+"""Does the image model explain the stack? Checks that warn instead of a confident wrong law.
+
+A tight bootstrap interval only says the contacts agree with each other; it cannot see a bias
+that every contact shares (a wrong PSF, a facet that is not the disc the estimator assumes, a
+film of continuous phase around it). Each check below compares two things that must agree
+when the model holds, and each warning names what it saw and what it may bias:
+
+``psf_edge_misfit``
+    Reduced chi^2 of the edge fit (``calibration.estimate_psf``) with the measured noise
+    model: spheres blurred by a Gaussian do not explain the droplet edges.
+``psf_stated_mismatch`` / ``psf_given_mismatch``
+    The PSF the file states, or the user gave, differs from the estimate.
+``facet_calibration_missing`` / ``facet_shape_spread`` / ``facet_given_mismatch``
+    No laterally resolved facet to calibrate the sheet brightness (a rests on the assumed
+    one); resolved facets whose extent and integrated brightness disagree from facet to
+    facet (they are not uniform discs); a given facet grey level the image contradicts.
+``contact_residual``
+    Mean squared normalised residual in the contacts' cylinders, over that in the rest of the
+    droplets: structure around contacts the facet model does not explain.
+``orientation_split``
+    b from facets facing z (|n_z| > 1/2) and from facets facing the image plane disagree
+    beyond their intervals. An imaging error is anisotropic (the PSF is 3x longer along z),
+    so it biases the two groups differently; physics does not know the optical axis.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+#: thresholds of the checks (see the module notes); measured on stacks of two generators
+THRESHOLDS = dict(
+    psf_edge_reduced_chi2=2.0,
+    psf_relative_mismatch=0.15,
+    facet_log_ratio_spread=0.3,
+    facet_relative_mismatch=0.15,
+    contact_residual_ratio=1.5,
+    orientation_split_sigmas=2.0,
+)
+
+
+def _warn(out, code, message):
+    out.append(dict(code=code, message=message))
+
+
+def calibration_warnings(calibration, thresholds=THRESHOLDS):
+    """Warnings from the PSF and facet calibration records of ``pipeline.fit_stack``."""
+    out = []
+    fit = calibration.get("psf_fit")
+    if fit is not None:
+        chi2 = fit["reduced_chi2"]
+        if chi2 > thresholds["psf_edge_reduced_chi2"]:
+            _warn(
+                out,
+                "psf_edge_misfit",
+                f"droplet edges are not spheres blurred by a Gaussian (reduced chi^2 "
+                f"{chi2:.2f} > {thresholds['psf_edge_reduced_chi2']}): PSF and radii may be biased",
+            )
+        est = np.asarray(fit["psf_sigma_um"])
+        se = np.asarray(fit["psf_sigma_se_um"])
+        for key, code in (
+            ("psf_stated_um", "psf_stated_mismatch"),
+            ("psf_given_um", "psf_given_mismatch"),
+        ):
+            other = calibration.get(key)
+            if other is None or (
+                key == "psf_stated_um" and calibration.get("psf_stated_source") == "default"
+            ):
+                continue
+            other = np.asarray(other)
+            rel = np.abs(other / est - 1)
+            if np.any((rel > thresholds["psf_relative_mismatch"]) & (np.abs(other - est) > 3 * se)):
+                _warn(
+                    out,
+                    code,
+                    f"PSF {'stated by the file' if key == 'psf_stated_um' else 'given'} "
+                    f"{np.round(other, 3).tolist()} um differs from the estimate "
+                    f"{np.round(est, 3).tolist()} um by up to {100 * rel.max():.0f} %",
+                )
+    facet = calibration.get("facet")
+    if not isinstance(facet, dict):
+        if calibration.get("facet_source") != "given":
+            _warn(
+                out,
+                "facet_calibration_missing",
+                "no laterally resolved facet to measure the facet brightness: a rests on the "
+                f"assumed facet grey {calibration.get('facet_grey')} and thickness "
+                f"{calibration.get('facet_thickness_um')} um",
+            )
+        return out
+    if facet["log_ratio_spread"] > thresholds["facet_log_ratio_spread"]:
+        _warn(
+            out,
+            "facet_shape_spread",
+            f"resolved facets' extent and brightness disagree (spread of ln ratio "
+            f"{facet['log_ratio_spread']:.2f} > {thresholds['facet_log_ratio_spread']}): facets "
+            "are not uniform discs, a is uncertain",
+        )
+    if calibration.get("facet_source") == "given":
+        rel = facet["sheet_grey_um"] / facet["assumed_sheet_grey_um"] - 1
+        if (
+            abs(rel) > thresholds["facet_relative_mismatch"]
+            and abs(facet["sheet_grey_um"] - facet["assumed_sheet_grey_um"])
+            > 3 * facet["sheet_se_grey_um"]
+        ):
+            _warn(
+                out,
+                "facet_given_mismatch",
+                f"the given facet grey and thickness imply a sheet brightness "
+                f"{facet['assumed_sheet_grey_um']:.1f} grey um; the resolved facets show "
+                f"{facet['sheet_grey_um']:.1f} +- {facet['sheet_se_grey_um']:.1f} "
+                f"({100 * rel:+.0f} %): a is off by about that factor to the power b",
+            )
+    return out
+
+
+def contact_residual_ratio(stack, image_model, noise_model, weight, cylinders, inner):
+    """Mean squared normalised residual inside the contacts' cylinders over that elsewhere
+    inside the droplets (both on weighted, unsaturated voxels).
+
+    Parameters
+    ----------
+    stack : Stack
+    image_model : ndarray, float32
+        Spheres and facets (grey levels).
+    noise_model : calibration.NoiseModel
+    weight : ndarray of bool
+    cylinders : ndarray of bool
+        Voxels in any contact's integration cylinder.
+    inner : ndarray of bool
+        Voxels inside the droplets.
+    """
+    ok = weight & (stack.image < 255) & inner
+    r = stack.image.astype(np.float32) - image_model
+    z2 = r * r / noise_model.sigma(image_model) ** 2
+    a, b = ok & cylinders, ok & ~cylinders
+    if a.sum() < 100 or b.sum() < 100:
+        return float("nan")
+    return float(z2[a].mean() / z2[b].mean())
+
+
+def orientation_split(contacts, selected, fit_kw, min_contacts=30):
+    """b and a fitted separately on facets facing z and facets facing the image plane.
+
+    Returns a dict (``b_z``, ``b_plane``, intervals, ``n_z``, ``n_plane``, ``sigmas``: the
+    difference of the two b over the quadrature sum of their half-intervals at 95 %) or None
+    when a group has fewer than ``min_contacts``.
+    """
+    from . import StackError
+    from .fit import fit_power_law
+
+    nz = np.abs(contacts.normals[:, 0])
+    out = {}
+    fits = {}
+    for tag, m in (("z", nz > 0.5), ("plane", nz <= 0.5)):
+        sel = selected & m
+        out[f"n_{tag}"] = int(sel.sum())
+        if sel.sum() < min_contacts:
+            return None
+        sc = None if contacts.area_cal_sigma_um2 is None else contacts.area_cal_sigma_um2[sel]
+        try:
+            fits[tag] = fit_power_law(
+                contacts.area_mea_um2[sel],
+                contacts.area_cal_um2[sel],
+                contacts.area_sigma_um2[sel],
+                sigma_area_cal_um2=sc,
+                **fit_kw,
+            )
+        except StackError:
+            return None
+    for tag, f in fits.items():
+        out[f"b_{tag}"] = f.area_exponent
+        out[f"ci_b_{tag}"] = list(f.ci_area_exponent)
+        out[f"a_{tag}"] = f.area_prefactor
+    half = [np.diff(f.ci_area_exponent)[0] / 2 for f in fits.values()]
+    diff = fits["z"].area_exponent - fits["plane"].area_exponent
+    out["difference"] = float(diff)
+    out["sigmas"] = float(abs(diff) / max(np.hypot(*half) / 1.96, 1e-12))
+    return out
+
+
+def result_warnings(checks, thresholds=THRESHOLDS):
+    """Warnings from the residual and orientation checks."""
+    out = []
+    ratio = checks.get("contact_residual_ratio")
+    if ratio is not None and np.isfinite(ratio) and ratio > thresholds["contact_residual_ratio"]:
+        _warn(
+            out,
+            "contact_residual",
+            f"the image around contacts is not explained by the facet model (residual "
+            f"{ratio:.2f}x that inside droplets > {thresholds['contact_residual_ratio']}): "
+            "facets are not the estimator's discs (graded, curved, a film around them)",
+        )
+    split = checks.get("orientation_split")
+    if split is not None and split["sigmas"] > thresholds["orientation_split_sigmas"]:
+        _warn(
+            out,
+            "orientation_split",
+            f"b from facets facing z ({split['b_z']:.3f}, {split['n_z']} contacts) and facing "
+            f"the image plane ({split['b_plane']:.3f}, {split['n_plane']}) differ by "
+            f"{split['sigmas']:.1f} sigma: the imaging model is wrong along one axis, b is "
+            "biased by about half the difference",
+        )
+    return out

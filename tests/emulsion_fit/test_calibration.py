@@ -1,0 +1,204 @@
+"""Imaging calibration from the image: noise model, PSF and levels, facet sheet brightness,
+area estimators against closed forms, and the model checks (emulsion_fit.calibration,
+emulsion_fit.diagnostics). Stacks come from both generators: ``synth`` (exact partial
+volumes) and the independently written ``phantom`` (point-sampled, FFT blur)."""
+
+import numpy as np
+import pytest
+
+from emulsion_fit import StackError
+from emulsion_fit.calibration import (
+    NoiseModel,
+    calibrate_facet_sheet,
+    estimate_noise_model,
+    estimate_psf,
+)
+from emulsion_fit.detection import GreyLevels
+from emulsion_fit.stack_io import Stack
+
+VOX = np.array([0.4, 0.2, 0.2])
+#: four well separated droplets: every edge voxel depends on one droplet only
+CENTRES = np.array([[6.0, 6.0, 6.0], [6.0, 6.0, 16.0], [6.0, 16.0, 6.0], [6.0, 16.0, 16.0]])
+RADII = np.array([3.4, 3.0, 3.8, 3.4])
+SHAPE = (30, 110, 110)
+
+
+def _spheres(psf, photons_per_grey=None, seed=0):
+    from emulsion_fit.reconstruction import render_image_model
+
+    img = render_image_model(SHAPE, VOX, psf, CENTRES, RADII, 30.0, 90.0, supersample=4)
+    if photons_per_grey:
+        rng = np.random.default_rng(seed)
+        img = rng.poisson(img * photons_per_grey) / photons_per_grey
+        img = img + rng.normal(0, 2.0, img.shape)
+    return Stack(np.clip(np.rint(img), 0, 255).astype(np.uint8), VOX, psf)
+
+
+def test_noise_model_recovers_photon_and_read_noise():
+    # two flat slabs: var(I) = I / photons + read^2 + 1/12 (rounding)
+    rng = np.random.default_rng(1)
+    level = np.where(np.arange(40)[:, None, None] < 20, 30.0, 90.0) * np.ones((40, 64, 64))
+    img = rng.poisson(level * 4.0) / 4.0 + rng.normal(0, 2.0, level.shape)
+    stack = Stack(np.clip(np.rint(img), 0, 255).astype(np.uint8), VOX, (0.5, 0.17, 0.17))
+    nm = estimate_noise_model(stack, GreyLevels(30.0, 90.0, 5.0, 0.0))
+    for grey in (30.0, 90.0):
+        true = np.sqrt(grey / 4.0 + 4.0 + 1 / 12)
+        assert nm.sigma(grey) == pytest.approx(true, rel=0.05)
+    assert nm.gain == pytest.approx(0.25, rel=0.15)
+
+
+@pytest.mark.parametrize("psf", [(0.5, 0.17, 0.17), (0.3, 0.12, 0.12), (0.7, 0.25, 0.25)])
+def test_psf_recovered_from_sphere_edges(psf):
+    stack = _spheres(psf)
+    # a start 30 % off in every sigma and droplets 0.1 um off
+    est = estimate_psf(
+        stack,
+        CENTRES + 0.05,
+        RADII + 0.1,
+        GreyLevels(30, 90, 1, 0),
+        np.ones(SHAPE, np.uint8),
+        NoiseModel(0.0, 1.0, 0),
+        initial_sigma_um=1.3 * np.asarray(psf),
+    )
+    # the closed-form edge model is exact to a few per cent for an anisotropic PSF
+    np.testing.assert_allclose(est.psf_sigma_um, psf, rtol=0.04)
+    np.testing.assert_allclose(est.radii_um, RADII, atol=0.02)
+    # levels to 1 grey (1 % of the contrast)
+    assert est.background_grey == pytest.approx(30.0, abs=0.6)
+    assert est.droplet_grey == pytest.approx(90.0, abs=0.6)
+
+
+def test_psf_with_noise_has_honest_errors_and_chi2():
+    psf = (0.5, 0.17, 0.17)
+    stack = _spheres(psf, photons_per_grey=4.0)
+    nm = NoiseModel(0.25, 4.0 + 1 / 12, 0)
+    est = estimate_psf(
+        stack, CENTRES, RADII, GreyLevels(30, 90, 5, 0), np.ones(SHAPE, np.uint8), nm
+    )
+    assert est.reduced_chi2 == pytest.approx(1.0, abs=0.1)
+    assert np.all(est.psf_sigma_se_um > 0)
+    np.testing.assert_allclose(est.psf_sigma_um, psf, rtol=0.05)
+
+
+def test_psf_of_the_independent_generator():
+    """The phantom renders by point sampling and FFT blur: nothing shared with our model."""
+    from emulsion_fit.phantom import render_phantom
+
+    c = CENTRES[:, [0, 1, 2]] + np.array([2.0, 0, 0])
+    stack, truth, _ = render_phantom(
+        centres_um=c,
+        radii_um=RADII,
+        box_length_um=22.0,
+        voxel_size_um=(0.3, 0.2, 0.2),
+        psf_sigma_um=(0.55, 0.15, 0.15),
+        shape="truncated_spheres",
+        noise=False,
+    )
+    # phantom voxel k is centred at k d; ours at (k + 1/2) d
+    centres = truth["centres_um"] + 0.5 * np.array([0.3, 0.2, 0.2])
+    est = estimate_psf(
+        stack,
+        centres,
+        truth["radii_um"],
+        GreyLevels(35, 95, 1, 0),
+        np.ones(stack.shape, np.uint8),
+        NoiseModel(0.0, 1.0, 0),
+    )
+    np.testing.assert_allclose(est.psf_sigma_um, (0.55, 0.15, 0.15), rtol=0.05)
+
+
+def test_psf_needs_droplets():
+    stack = _spheres((0.5, 0.17, 0.17))
+    with pytest.raises(StackError, match="--psf-sigma"):
+        estimate_psf(
+            stack,
+            CENTRES[:2],
+            RADII[:2],
+            GreyLevels(30, 90, 1, 0),
+            np.ones(SHAPE, np.uint8),
+            NoiseModel(0.0, 1.0, 0),
+        )
+
+
+def _pair(normal, profile, xi_um=0.3, thickness_um=0.3, film=False):
+    """Two truncated spheres (R = 3.4 um, half overlap ``xi_um``) touching along ``normal``,
+    rendered by the phantom without noise; returns the stack, our-convention centres, radii
+    and the truth."""
+    from emulsion_fit.phantom import render_phantom
+
+    n = np.asarray(normal, float) / np.linalg.norm(normal)
+    mid = np.array([8.0, 8.0, 8.0])
+    c = np.array([mid - (3.4 - xi_um) * n, mid + (3.4 - xi_um) * n])
+    vox = np.array([0.3, 0.2, 0.2])
+    stack, truth, _ = render_phantom(
+        centres_um=c,
+        radii_um=np.array([3.4, 3.4]),
+        box_length_um=16.0,
+        voxel_size_um=tuple(vox),
+        psf_sigma_um=(0.5, 0.17, 0.17),
+        shape="truncated_spheres",
+        facet_profile=profile,
+        facet_thickness_um=thickness_um,
+        film=film,
+        area_scatter=0.0,
+        noise=False,
+    )
+    return stack, truth["centres_um"] + 0.5 * vox, truth["radii_um"], truth
+
+
+def _area(stack, c, r, matched):
+    from emulsion_fit.pipeline import _measure
+
+    con, _levels, _model = _measure(
+        stack,
+        c,
+        r,
+        np.ones(stack.shape, np.uint8),
+        noise=1.0,
+        facet_grey=205.0,
+        facet_thickness_um=0.3 * GAUSS_FWHM_INTEGRAL,
+        matched_rounds=2 if matched else 0,
+    )
+    assert len(con.pairs) == 1
+    return con.area_mea_um2[0]
+
+
+#: integral of the phantom's Gaussian normal profile per unit FWHM, sqrt(pi / (4 ln 2))
+GAUSS_FWHM_INTEGRAL = 1.0644670194312262
+TILTS = [(1, 0, 0), (0, 0, 1), (1, 0, 1)]
+
+
+@pytest.mark.parametrize(
+    "normal, tolerance", [((1, 0, 0), 0.05), ((0, 0, 1), 0.05), ((1, 0, 1), 0.12)]
+)
+@pytest.mark.parametrize("profile, fraction", [("uniform", 1.0), ("graded", 0.5)])
+def test_integral_estimator_closed_forms(normal, tolerance, profile, fraction):
+    """The excess-brightness integral over the cylinder divided by the sheet brightness is the
+    facet's brightness-weighted area: A_true for a uniform disc, A_true / (p + 1) for the
+    graded profile (1 - rho^2 / rho_f^2)^p, at any tilt (the blur conserves the integral).
+    Measured: within 1-4 % along the axes; at 45 degrees +5 % (uniform) and +10 % (graded),
+    the droplet surfaces that cross the cylinder (nm of mismatch between the phantom's point
+    sampling and our partial volumes) adding to the integral."""
+    stack, c, r, truth = _pair(normal, profile)
+    area = _area(stack, c, r, matched=False)
+    assert area == pytest.approx(fraction * truth["area_true_um2"][0], rel=tolerance)
+
+
+@pytest.mark.parametrize("normal", TILTS)
+def test_matched_filter_on_its_own_model(normal):
+    """Where its model holds (a uniform disc) the matched filter is within 5 % at any tilt."""
+    stack, c, r, truth = _pair(normal, "uniform")
+    assert _area(stack, c, r, matched=True) == pytest.approx(truth["area_true_um2"][0], rel=0.05)
+
+
+def test_matched_filter_off_its_model():
+    """On graded facets the disc template is wrong and the matched filter reads low: 0.85-0.91
+    of the brightness-weighted area (measured, xi 0.15-0.4 um, normals along z and x), while
+    the model-light integral reads 0.98-1.13. Both bounds are asserted so that a change of
+    either estimator shows here."""
+    for normal in ((1, 0, 0), (0, 0, 1)):
+        for xi in (0.15, 0.4):
+            stack, c, r, truth = _pair(normal, "graded", xi_um=xi)
+            weighted = 0.5 * truth["area_true_um2"][0]
+            assert 0.8 < _area(stack, c, r, matched=True) / weighted < 0.95
+            assert 0.95 < _area(stack, c, r, matched=False) / weighted < 1.16
