@@ -470,8 +470,11 @@ def _levenberg_marquardt(stack, flat, local, nd, x, y, w, max_iterations=40, tol
     return x, chi2_each, np.linalg.inv(schur)
 
 
-#: trial scales of the facet areas for the shape fit of :func:`calibrate_facet_sheet`
+#: trial scales of the facet areas for the shape fit of :func:`calibrate_facet_sheet`: a
+#: wide grid while the sheet brightness may be far off, then a fine one (a parabola through
+#: the wide grid's points reads the areas 3 % high, measured on rendered stacks)
 AREA_SCALES = (0.5, 0.71, 1.0, 1.41, 2.0)
+AREA_SCALES_FINE = (0.7, 0.84, 1.0, 1.19, 1.41)
 
 
 @dataclass
@@ -501,20 +504,24 @@ class FacetCalibration:
         return asdict(self)
 
 
-def resolved_facets(stack, contacts, min_resolution=2.0, min_significance=20.0):
-    """Facets whose radius exceeds ``min_resolution`` times the widest in-plane blur, bright
-    far above the noise, inside the image and unsaturated: their in-plane extent is seen."""
+def resolved_facets(stack, contacts, min_resolution=1.5, min_significance=20.0):
+    """Facets whose radius exceeds ``min_resolution`` times the in-plane blur (geometric
+    mean of its two axes), bright far above the noise, inside the image and unsaturated:
+    their in-plane extent is seen."""
     from .reconstruction import effective_sigma_um
 
     sig2 = effective_sigma_um(stack.psf_sigma_um, stack.voxel_size_um) ** 2
     n = contacts.normals
-    in_plane = sig2[1:].max() + (sig2[0] - sig2[1:].max()) * (1 - n[:, 0] ** 2)
+    # in the facet plane: the horizontal axis sees the lateral blur, the other one a mixture
+    lateral = sig2[1:].max()
+    tilted = lateral + (sig2[0] - lateral) * (1 - n[:, 0] ** 2)
+    blur = (lateral * tilted) ** 0.25
     radius = np.sqrt(np.clip(contacts.area_mea_um2, 0, None) / np.pi)
     return (
         contacts.inside
         & ~contacts.saturated
         & (contacts.significance >= min_significance)
-        & (radius >= min_resolution * np.sqrt(in_plane))
+        & (radius >= min_resolution * blur)
     )
 
 
@@ -526,13 +533,14 @@ def calibrate_facet_sheet(
     thickness_um,
     sheet_grey_um,
     min_facets=8,
+    scales=AREA_SCALES,
     **selection,
 ):
     """Measure the facets' sheet brightness from the shapes of the laterally resolved ones.
 
     The integrated estimator gives A_int = E / S with E the facet's integrated excess
     brightness: its scale rests on S. For a facet whose in-plane extent is resolved, the
-    extent itself gives the area: discs of areas lambda A_int (``AREA_SCALES``) are rendered
+    extent itself gives the area: discs of areas lambda A_int (``scales``) are rendered
     and matched to the residual image, and the best lambda (a parabola through the matched
     filter's explained variance in ln lambda) gives A_shape = lambda A_int, whatever the
     brightness. Then S = S_assumed median(A_int / A_shape).
@@ -550,6 +558,8 @@ def calibrate_facet_sheet(
         S_assumed = facet_contrast_grey * thickness_um.
     min_facets : int
         Fewer resolved facets give no calibration (None).
+    scales : sequence of 5 float
+        Trial scales lambda, geometric, centred on 1.
     **selection
         Passed to :func:`resolved_facets`.
 
@@ -581,15 +591,15 @@ def calibrate_facet_sheet(
     # each resolved facet's own signal back into the residual, its neighbours' left out
     resid = stack.image.astype(np.float32) - image_model + own
     scores = []
-    for s in AREA_SCALES:
+    for s in scales:
         t = own if s == 1.0 else template(s)
         rt, tt = match_facets(stack, sub, resid, t)
         scores.append(rt**2 / np.maximum(tt, 1e-12))
     scores = np.array(scores)
-    x = np.log(AREA_SCALES)
+    x = np.log(scales)
     best = np.argmax(scores, axis=0)
-    interior = (best > 0) & (best < len(AREA_SCALES) - 1)
-    k = np.clip(best, 1, len(AREA_SCALES) - 2)
+    interior = (best > 0) & (best < len(scales) - 1)
+    k = np.clip(best, 1, len(scales) - 2)
     cols = np.arange(len(area))
     y0, y1, y2 = scores[k - 1, cols], scores[k, cols], scores[k + 1, cols]
     h = x[1] - x[0]

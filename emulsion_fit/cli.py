@@ -374,7 +374,12 @@ def build_parser():
         help="Gaussian PSF sigmas in um; default: estimated from the droplets' free surfaces "
         "(a PSF the file states is only compared with the estimate)",
     )
-    f.add_argument("--sweeps", type=int, default=60, help="annealing sweeps (default 60)")
+    f.add_argument(
+        "--sweeps",
+        type=int,
+        default=25,
+        help="annealing sweeps (default 25: the start is already refined by the PSF fit)",
+    )
     f.add_argument(
         "--change-tolerance",
         type=_positive("change-tolerance"),

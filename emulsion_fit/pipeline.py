@@ -32,7 +32,7 @@ FACET_THICKNESS_START_UM = 0.4
 AREA_ESTIMATORS = ("matched", "integral")
 
 DEFAULT_OPTIONS = dict(
-    n_sweeps=60,
+    n_sweeps=25,
     temperature_start=10.0,
     temperature_end=0.05,
     change_tolerance=0.05,
@@ -41,6 +41,7 @@ DEFAULT_OPTIONS = dict(
     facet_thickness_um=None,
     psf_sigma_um=None,
     area_estimator="matched",
+    film="auto",
     method="effective_variance",
     min_xi_um=0.05,
     deming_ratio=1.0,
@@ -120,6 +121,47 @@ def _sigma_xi(contacts, cov):
     return np.sqrt(np.clip(var, 0, None))
 
 
+#: film template: continuous phase of this thickness on the faces outside the facets (um)
+FILM_NOMINAL_THICKNESS_UM = 0.1
+#: smallest film put into the model, in units of the nominal thickness (5 nm)
+FILM_MIN_NOMINAL = 0.05
+
+
+def _film_step(stack, centres, radii, contacts, image_model, contrast, noise):
+    """Darkness of a film on the faces outside the facets, in units of a nominal film
+    (``FILM_NOMINAL_THICKNESS_UM`` of continuous phase), from the residual image.
+
+    Per contact, the residual is projected on the film template (the face disc minus the
+    facet disc, darkened by the droplet contrast); the median over the contacts whose face
+    carries most of the template is the estimate, its standard error from their spread.
+    Returns (darkness, standard error, unit template in grey levels).
+    """
+    from .contacts import match_facets
+    from .synth import contact_geometry
+
+    p = contacts.pairs
+    pts, nrm, rc = contact_geometry(
+        centres[p[:, 0]], centres[p[:, 1]], radii[p[:, 0]], radii[p[:, 1]]
+    )
+    args = (stack.shape, stack.voxel_size_um, stack.psf_sigma_um, pts, nrm)
+    face = render_facets(*args, np.pi * rc**2, FILM_NOMINAL_THICKNESS_UM)
+    facet = render_facets(*args, np.clip(contacts.area_mea_um2, 0, None), FILM_NOMINAL_THICKNESS_UM)
+    unit = (-contrast * np.clip(face - facet, 0, None)).astype(np.float32)
+    resid = stack.image.astype(np.float32) - image_model
+    rt, tt = match_facets(stack, contacts, resid, unit)
+    use = contacts.inside & (tt > 0)
+    if use.sum() == 0:
+        return 0.0, np.inf, unit
+    if use.sum() < 10:
+        # too few for a spread: the pooled projection and its noise error
+        return float(rt[use].sum() / tt[use].sum()), noise / np.sqrt(tt[use].sum()), unit
+    use &= tt > np.median(tt[use])
+    beta = rt[use] / tt[use]
+    med = float(np.median(beta))
+    se = float(1.2533 * 1.4826 * np.median(np.abs(beta - med)) / np.sqrt(len(beta)))
+    return med, se, unit
+
+
 def _measure(
     stack,
     centres,
@@ -133,6 +175,7 @@ def _measure(
     inner_occupancy=0.8,
     matched_rounds=2,
     min_template_area_um2=0.05,
+    film=None,
 ):
     """Facet areas against the exact sphere-union model (2x supersampled).
 
@@ -188,64 +231,93 @@ def _measure(
     # few nm does not change the model, whereas on the droplet surfaces that cross a cylinder it
     # changes the integral by contrast * dR * surface ~ 0.1 um^2 per 5 nm
     inner = occ > inner_occupancy
-    con = measure_contacts(stack, centres, radii, model, noise, sheet, mask=inner)
-    con_full = measure_contacts(stack, centres, radii, model, noise, sheet)
-    con.inside = con_full.inside
-    for k in range(rounds + matched_rounds):
-        # every positive facet goes into the model: an unmodelled faint one leaks into its
-        # neighbours' cylinders
-        ok = con.area_mea_um2 > 0
-        matched = k >= rounds
-        if not ok.any() and not matched:
-            break
-        fp = con.pairs if matched else con.pairs[ok]
-        pts, nrm, _ = contact_geometry(
-            centres[fp[:, 0]], centres[fp[:, 1]], radii[fp[:, 0]], radii[fp[:, 1]]
-        )
-        # the matched filter needs a template for every contact: faint ones get a small disc
-        a_model = (
-            np.clip(con.area_mea_um2, min_template_area_um2, None)
-            if matched
-            else con.area_mea_um2[ok]
-        )
-        fac = render_facets(
-            stack.shape,
-            stack.voxel_size_um,
-            stack.psf_sigma_um,
-            pts,
-            nrm,
-            a_model,
-            facet_thickness_um,
-        )
-        fac_grey = ((facet_grey - bg - contrast) * fac).astype(np.float32)
-        if matched:
-            from .contacts import match_facets
 
-            resid = stack.image.astype(np.float32) - model - fac_grey
-            rt, tt = match_facets(stack, con, resid, fac_grey)
-            # a template outside the image (tt ~ 0) carries no information: keep that area
-            seen = tt > 1.0
-            tt = np.where(seen, tt, 1.0)
-            con.area_mea_um2 = np.where(seen, a_model * (1.0 + rt / tt), con.area_mea_um2)
-            con.area_sigma_um2 = np.where(seen, a_model * noise / np.sqrt(tt), np.inf)
+    def areas(model):
+        image_model = model
+        con = measure_contacts(stack, centres, radii, model, noise, sheet, mask=inner)
+        con_full = measure_contacts(stack, centres, radii, model, noise, sheet)
+        con.inside = con_full.inside
+        for k in range(rounds + matched_rounds):
+            # every positive facet goes into the model: an unmodelled faint one leaks into its
+            # neighbours' cylinders
+            ok = con.area_mea_um2 > 0
+            matched = k >= rounds
+            if not ok.any() and not matched:
+                break
+            fp = con.pairs if matched else con.pairs[ok]
+            pts, nrm, _ = contact_geometry(
+                centres[fp[:, 0]], centres[fp[:, 1]], radii[fp[:, 0]], radii[fp[:, 1]]
+            )
+            # the matched filter needs a template for every contact: faint ones get a small disc
+            a_model = (
+                np.clip(con.area_mea_um2, min_template_area_um2, None)
+                if matched
+                else con.area_mea_um2[ok]
+            )
+            fac = render_facets(
+                stack.shape,
+                stack.voxel_size_um,
+                stack.psf_sigma_um,
+                pts,
+                nrm,
+                a_model,
+                facet_thickness_um,
+            )
+            fac_grey = ((facet_grey - bg - contrast) * fac).astype(np.float32)
+            if matched:
+                from .contacts import match_facets
+
+                resid = stack.image.astype(np.float32) - model - fac_grey
+                rt, tt = match_facets(stack, con, resid, fac_grey)
+                # a template outside the image (tt ~ 0) carries no information: keep that area
+                seen = tt > 1.0
+                tt = np.where(seen, tt, 1.0)
+                con.area_mea_um2 = np.where(seen, a_model * (1.0 + rt / tt), con.area_mea_um2)
+                con.area_sigma_um2 = np.where(seen, a_model * noise / np.sqrt(tt), np.inf)
+                image_model = model + fac_grey
+                continue
+            # fraction of each facet's blurred signal that the inner mask keeps (model facets)
+            zero = np.zeros(stack.shape, np.float32)
+            f_in = measure_contacts(
+                stack, centres, radii, zero - fac_grey, 1.0, sheet, pairs=con.pairs, mask=inner
+            ).area_mea_um2
+            f_all = measure_contacts(
+                stack, centres, radii, zero - fac_grey, 1.0, sheet, pairs=con.pairs
+            ).area_mea_um2
+            capture = np.where(
+                f_all > 1e-6, np.clip(f_in / np.maximum(f_all, 1e-12), 0.3, 1.0), 1.0
+            )
+            upd = measure_contacts(
+                stack, centres, radii, model + fac_grey, noise, sheet, pairs=con.pairs, mask=inner
+            )
+            prev = np.where(ok, con.area_mea_um2, 0.0)
+            con.area_mea_um2 = prev + upd.area_mea_um2 / capture
+            con.area_sigma_um2 = upd.area_sigma_um2 / capture
             image_model = model + fac_grey
-            continue
-        # fraction of each facet's blurred signal that the inner mask keeps (model facets)
-        zero = np.zeros(stack.shape, np.float32)
-        f_in = measure_contacts(
-            stack, centres, radii, zero - fac_grey, 1.0, sheet, pairs=con.pairs, mask=inner
-        ).area_mea_um2
-        f_all = measure_contacts(
-            stack, centres, radii, zero - fac_grey, 1.0, sheet, pairs=con.pairs
-        ).area_mea_um2
-        capture = np.where(f_all > 1e-6, np.clip(f_in / np.maximum(f_all, 1e-12), 0.3, 1.0), 1.0)
-        upd = measure_contacts(
-            stack, centres, radii, model + fac_grey, noise, sheet, pairs=con.pairs, mask=inner
+        return con, image_model
+
+    con, image_model = areas(model)
+    if film is not None and film.get("mode") == "auto" and len(con.pairs):
+        # a dark film of continuous phase on the faces around the facets: estimate its
+        # darkness from the image, and only if it is there put it into the model
+        film_model = np.zeros(stack.shape, np.float32)
+        total = 0.0
+        # each step is a projection with the facets held: a few alternations converge
+        for _ in range(4):
+            step, se, unit = _film_step(stack, centres, radii, con, image_model, contrast, noise)
+            if film.get("darkness") is None:
+                film.update(darkness=0.0, se=se)
+            if not (step > 3 * se and total + step > FILM_MIN_NOMINAL):
+                break
+            total += step
+            film_model += step * unit
+            con, image_model = areas(model + film_model)
+        film.update(
+            darkness=float(total),
+            se=float(se),
+            applied=bool(total > 0),
+            thickness_um=float(total * FILM_NOMINAL_THICKNESS_UM),
         )
-        prev = np.where(ok, con.area_mea_um2, 0.0)
-        con.area_mea_um2 = prev + upd.area_mea_um2 / capture
-        con.area_sigma_um2 = upd.area_sigma_um2 / capture
-        image_model = model + fac_grey
     return con, (float(bg), float(contrast)), image_model
 
 
@@ -304,14 +376,18 @@ def _calibrate_psf(stack, levels, centres_um, radii_um, opt):
 def _refine_psf(stack, levels, anneal_result, record, opt):
     """Second PSF estimate, from the annealed droplets; the first one stays in the record."""
     from .calibration import NoiseModel
+    from .contacts import facet_cylinder_mask
 
     nm = record["noise_model"]
+    c, r = anneal_result.centres_um, anneal_result.radii_um
+    # facets' blurred tails reach past the bright voxels the weights leave out
+    weight = anneal_result.weight.astype(bool) & ~facet_cylinder_mask(stack, c, r)
     est = estimate_psf(
         stack,
-        anneal_result.centres_um,
-        anneal_result.radii_um,
+        c,
+        r,
         levels,
-        anneal_result.weight,
+        weight,
         NoiseModel(nm["gain"], nm["offset_grey2"], nm["n_voxels"]),
         initial_sigma_um=stack.psf_sigma_um,
         seed=opt["seed"],
@@ -333,14 +409,57 @@ def _facet_start(opt):
     return float(grey), float(thickness)
 
 
-def _calibrate_facets(stack, contacts, image_model, levels, facet_grey, thickness, record):
+def _measure_calibrated(
+    stack, centres, radii, weight, facet_grey, measure, record, estimate, rounds=4, tolerance=0.02
+):
+    """``_measure`` with the facet grey level calibrated on the result and measured again,
+    until the sheet brightness changes by less than ``tolerance`` (the templates' sizes
+    depend on the areas, so one calibration is not yet self-consistent)."""
+    film = record.setdefault("film", {})
+    film["mode"] = measure["film_mode"]
+    kw = {k: v for k, v in measure.items() if k != "film_mode"}
+    con, levels, model = _measure(
+        stack, centres, radii, weight, facet_grey=facet_grey, film=film, **kw
+    )
+    if not estimate:
+        return con, levels, model, facet_grey
+    history = record.setdefault("facet_sheet_history_grey_um", [])
+    thickness = measure["facet_thickness_um"]
+    for k in range(rounds):
+        droplet = levels[0] + levels[1]
+        fine = k > 0 or record.get("facet_source") == "estimated"
+        new = _calibrate_facets(stack, con, model, levels, facet_grey, thickness, record, fine=fine)
+        change = (new - droplet) / (facet_grey - droplet) - 1
+        facet_grey = new
+        history.append(float((facet_grey - droplet) * thickness))
+        con, levels, model = _measure(
+            stack, centres, radii, weight, facet_grey=facet_grey, film=film, **kw
+        )
+        if abs(change) < tolerance:
+            break
+    return con, levels, model, facet_grey
+
+
+def _calibrate_facets(
+    stack, contacts, image_model, levels, facet_grey, thickness, record, fine=True
+):
     """Sheet brightness from the resolved facets; the facet grey level that gives it at the
     template thickness (only their product S enters the areas). Records it in ``record``."""
     droplet = levels[0] + levels[1]
     sheet0 = (facet_grey - droplet) * thickness
+    from .calibration import AREA_SCALES, AREA_SCALES_FINE
+
     cal = calibrate_facet_sheet(
-        stack, contacts, image_model, facet_grey - droplet, thickness, sheet0
+        stack,
+        contacts,
+        image_model,
+        facet_grey - droplet,
+        thickness,
+        sheet0,
+        scales=AREA_SCALES_FINE if fine else AREA_SCALES,
     )
+    if cal is None and record.get("facet_source") == "estimated":
+        return facet_grey  # keep the estimate of the previous round
     record["facet"] = cal.summary() if cal is not None else "not enough resolved facets"
     record["facet_source"] = "estimated" if cal is not None else "assumed"
     if cal is None:
@@ -399,6 +518,8 @@ def fit_stack(stack, progress=True, **options):
     where = stack.path or "<memory>"
     if not (0 < opt["change_tolerance"] <= 1):
         raise StackError(f"{where}: change_tolerance={opt['change_tolerance']} must be in (0, 1]")
+    if opt["film"] not in ("auto", "off"):
+        raise StackError(f"{where}: film={opt['film']!r}; allowed ['auto', 'off']")
     if opt["area_estimator"] not in AREA_ESTIMATORS:
         raise StackError(
             f"{where}: area_estimator={opt['area_estimator']!r}; allowed {list(AREA_ESTIMATORS)}"
@@ -427,10 +548,12 @@ def fit_stack(stack, progress=True, **options):
     times["psf_s"] = time.perf_counter() - t
 
     facet_grey, thickness = _facet_start(opt)
+    estimate_facets = opt["facet_grey"] is None
     measure = dict(
         noise=levels.noise,
         facet_thickness_um=thickness,
         matched_rounds=2 if opt["area_estimator"] == "matched" else 0,
+        film_mode=opt["film"],
     )
     res = anneal(
         stack,
@@ -460,16 +583,9 @@ def fit_stack(stack, progress=True, **options):
         c1, r1, h = polish_exact(stack, c1, r1, res.weight, n_iterations=opt["polish_iterations"])
         polish_hist += h
         for _ in range(opt["facet_rounds"]):
-            prov, lv, image_model = _measure(
-                stack, c1, r1, res.weight, facet_grey=facet_grey, **measure
+            prov, lv, image_model, facet_grey = _measure_calibrated(
+                stack, c1, r1, res.weight, facet_grey, measure, calibration, estimate_facets
             )
-            if calibration.get("facet") is None and opt["facet_grey"] is None:
-                facet_grey = _calibrate_facets(
-                    stack, prov, image_model, lv, facet_grey, thickness, calibration
-                )
-                prov, lv, image_model = _measure(
-                    stack, c1, r1, res.weight, facet_grey=facet_grey, **measure
-                )
             ok = prov.area_mea_um2 > 0
             c1, r1, h, cov = polish_exact(
                 stack,
@@ -489,17 +605,10 @@ def fit_stack(stack, progress=True, **options):
         r1 = r1 - bias
     times["polish_s"] = time.perf_counter() - t
     t = time.perf_counter()
-    after, levels_after, image_model = _measure(
-        stack, c1, r1, res.weight, facet_grey=facet_grey, **measure
+    after, levels_after, image_model, facet_grey = _measure_calibrated(
+        stack, c1, r1, res.weight, facet_grey, measure, calibration, estimate_facets
     )
-    if calibration.get("facet") is None and opt["facet_grey"] is None:
-        facet_grey = _calibrate_facets(
-            stack, after, image_model, levels_after, facet_grey, thickness, calibration
-        )
-        after, levels_after, image_model = _measure(
-            stack, c1, r1, res.weight, facet_grey=facet_grey, **measure
-        )
-    elif opt["facet_grey"] is not None:
+    if not estimate_facets:
         # a given facet grey level is checked against the resolved facets, not replaced
         _calibrate_facets(
             stack, after, image_model, levels_after, facet_grey, thickness, calibration
@@ -512,7 +621,15 @@ def fit_stack(stack, progress=True, **options):
     t = time.perf_counter()
     # the detected droplets measured with the same imaging calibration (paper, Fig. 2 inset)
     w0 = weight_map(stack, levels)
-    before, _lv, _m = _measure(stack, c0, r0, w0, facet_grey=facet_grey, **measure)
+    before, _lv, _m = _measure(
+        stack,
+        c0,
+        r0,
+        w0,
+        facet_grey=facet_grey,
+        film={"mode": opt["film"]},
+        **{k: v for k, v in measure.items() if k != "film_mode"},
+    )
     sel_before = _select(before, opt)
     times["contacts_before_s"] = time.perf_counter() - t
     dr = np.abs(r1 - r0) / r0
