@@ -473,8 +473,8 @@ def _levenberg_marquardt(stack, flat, local, nd, x, y, w, max_iterations=40, tol
 #: trial scales of the facet areas for the shape fit of :func:`calibrate_facet_sheet`: a
 #: wide grid while the sheet brightness may be far off, then a fine one (a parabola through
 #: the wide grid's points reads the areas 3 % high, measured on rendered stacks)
-AREA_SCALES = (0.5, 0.71, 1.0, 1.41, 2.0)
-AREA_SCALES_FINE = (0.7, 0.84, 1.0, 1.19, 1.41)
+AREA_SCALES = (0.25, 0.4, 0.63, 1.0, 1.6, 2.5, 4.0)
+AREA_SCALES_FINE = (0.61, 0.72, 0.85, 1.0, 1.18, 1.39, 1.64)
 
 
 @dataclass
@@ -558,7 +558,7 @@ def calibrate_facet_sheet(
         S_assumed = facet_contrast_grey * thickness_um.
     min_facets : int
         Fewer resolved facets give no calibration (None).
-    scales : sequence of 5 float
+    scales : sequence of float
         Trial scales lambda, geometric, centred on 1.
     **selection
         Passed to :func:`resolved_facets`.

@@ -34,7 +34,7 @@ THRESHOLDS = dict(
     facet_log_ratio_spread=0.3,
     facet_relative_mismatch=0.15,
     contact_residual_ratio=1.5,
-    orientation_split_sigmas=2.0,
+    orientation_split_sigmas=3.0,
 )
 
 

@@ -48,7 +48,8 @@ def _effective_variance_fit(A_m, A_c, sA, sAc, start=None, n_iter=6):
         x, y = np.log(A_m[ok]), np.log(A_c[ok])
         b0 = np.mean((y - y.mean()) ** 2) / max(np.mean((x - x.mean()) * (y - y.mean())), 1e-9)
         b0 = float(np.clip(b0, 0.3, 2.0))
-        start = (b0, float(np.mean(y) - b0 * np.mean(x)))
+        # inside the solver's bounds: a start outside them is an error, not a bad fit
+        start = (b0, float(np.clip(np.mean(y) - b0 * np.mean(x), -9.9, 9.9)))
     b, la = start
     s2 = 0.05
     for _ in range(n_iter):

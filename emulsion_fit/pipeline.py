@@ -410,7 +410,7 @@ def _facet_start(opt):
 
 
 def _measure_calibrated(
-    stack, centres, radii, weight, facet_grey, measure, record, estimate, rounds=4, tolerance=0.02
+    stack, centres, radii, weight, facet_grey, measure, record, estimate, rounds=5, tolerance=0.02
 ):
     """``_measure`` with the facet grey level calibrated on the result and measured again,
     until the sheet brightness changes by less than ``tolerance`` (the templates' sizes
@@ -425,9 +425,10 @@ def _measure_calibrated(
         return con, levels, model, facet_grey
     history = record.setdefault("facet_sheet_history_grey_um", [])
     thickness = measure["facet_thickness_um"]
-    for k in range(rounds):
+    # the wide grid of trial areas until the sheet brightness is within 15 %, then the fine one
+    fine = record.get("facet_source") == "estimated"
+    for _ in range(rounds):
         droplet = levels[0] + levels[1]
-        fine = k > 0 or record.get("facet_source") == "estimated"
         new = _calibrate_facets(stack, con, model, levels, facet_grey, thickness, record, fine=fine)
         change = (new - droplet) / (facet_grey - droplet) - 1
         facet_grey = new
@@ -435,8 +436,9 @@ def _measure_calibrated(
         con, levels, model = _measure(
             stack, centres, radii, weight, facet_grey=facet_grey, film=film, **kw
         )
-        if abs(change) < tolerance:
+        if abs(change) < tolerance and fine:
             break
+        fine = abs(change) < 0.15
     return con, levels, model, facet_grey
 
 
@@ -457,6 +459,8 @@ def _calibrate_facets(
         thickness,
         sheet0,
         scales=AREA_SCALES_FINE if fine else AREA_SCALES,
+        # a sheet assumed too bright makes every facet look small: be lenient at first
+        min_resolution=1.5 if fine else 1.0,
     )
     if cal is None and record.get("facet_source") == "estimated":
         return facet_grey  # keep the estimate of the previous round
@@ -704,7 +708,7 @@ def fit_stack(stack, progress=True, **options):
                 before.area_sigma_um2[sel_before],
                 **fit_kw,
             )
-        except StackError:
+        except (StackError, ValueError):
             fit_before = None
     cost_before = float(res.cost_history[0])
     cost_after = float(res.cost_history[-1])

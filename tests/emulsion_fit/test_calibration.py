@@ -202,3 +202,114 @@ def test_matched_filter_off_its_model():
             weighted = 0.5 * truth["area_true_um2"][0]
             assert 0.8 < _area(stack, c, r, matched=True) / weighted < 0.95
             assert 0.95 < _area(stack, c, r, matched=False) / weighted < 1.16
+
+
+def _pairs_stack(film=False, seed=3):
+    """Eight pairs of droplets (R = 2.5 um, xi = 0.3 um) with normals of every kind on a
+    2 x 2 x 2 lattice, rendered by the phantom with noise: enough resolved facets to
+    calibrate the sheet brightness, and to see a film."""
+    from emulsion_fit.phantom import render_phantom
+
+    rng = np.random.default_rng(seed)
+    centres = []
+    for corner in np.ndindex(2, 2, 2):
+        n = rng.normal(size=3)
+        n /= np.linalg.norm(n)
+        mid = 6.5 + 12.0 * np.asarray(corner, float) + rng.uniform(-0.3, 0.3, 3)
+        centres += [mid - 2.2 * n, mid + 2.2 * n]
+    vox = np.array([0.3, 0.2, 0.2])
+    stack, truth, _ = render_phantom(
+        centres_um=np.array(centres),
+        radii_um=np.full(len(centres), 2.5),
+        box_length_um=25.0,
+        voxel_size_um=tuple(vox),
+        psf_sigma_um=(0.5, 0.17, 0.17),
+        shape="truncated_spheres",
+        facet_thickness_um=0.3,
+        film=film,
+        area_scatter=0.0,
+        seed=seed,
+    )
+    return stack, truth["centres_um"] + 0.5 * vox, truth["radii_um"], truth
+
+
+def _measure_pairs(stack, c, r, facet_grey, film=None):
+    from emulsion_fit.pipeline import _measure
+
+    return _measure(
+        stack,
+        c,
+        r,
+        np.ones(stack.shape, np.uint8),
+        noise=5.0,
+        facet_grey=facet_grey,
+        facet_thickness_um=0.3 * GAUSS_FWHM_INTEGRAL,
+        film=film,
+    )
+
+
+@pytest.mark.parametrize("assumed_grey", [205.0, 160.0, 280.0])
+def test_facet_sheet_from_resolved_facets(assumed_grey):
+    """Whatever facet grey level the areas are first measured with (the true one, or a
+    sheet brightness 40 % too dark or 70 % too bright), the pipeline's calibration loop
+    ends on the true sheet brightness and the true areas."""
+    from emulsion_fit.pipeline import _measure_calibrated
+
+    stack, c, r, truth = _pairs_stack()
+    thickness = 0.3 * GAUSS_FWHM_INTEGRAL
+    record = {}
+    measure = dict(noise=5.0, facet_thickness_um=thickness, matched_rounds=2, film_mode="off")
+    con, _levels, _model, grey = _measure_calibrated(
+        stack, c, r, np.ones(stack.shape, np.uint8), assumed_grey, measure, record, True
+    )
+    true_sheet = (205.0 - 95.0) * thickness
+    assert record["facet_source"] == "estimated"
+    assert record["facet"]["sheet_grey_um"] == pytest.approx(true_sheet, rel=0.06)
+    assert record["facet"]["log_ratio_spread"] < 0.3
+    ratio = con.area_mea_um2 / truth["area_true_um2"][_truth_index(con, truth)]
+    assert np.median(ratio) == pytest.approx(1.0, abs=0.06)
+
+
+def test_facet_given_mismatch_warns_only_when_wrong():
+    """The check of a given facet calibration: silent for the true one, a warning for one
+    that is 40 % off."""
+    from emulsion_fit.diagnostics import calibration_warnings
+
+    stack, c, r, _truth = _pairs_stack()
+    thickness = 0.3 * GAUSS_FWHM_INTEGRAL
+    codes = {}
+    for given in (205.0, 95.0 + 0.6 * 110.0):
+        con, levels, model = _measure_pairs(stack, c, r, given)
+        drop = levels[0] + levels[1]
+        sheet = (given - drop) * thickness
+        cal = calibrate_facet_sheet(stack, con, model, given - drop, thickness, sheet, min_facets=5)
+        record = dict(facet=cal.summary(), facet_source="given", facet_grey=given)
+        codes[given] = [w["code"] for w in calibration_warnings(record)]
+    assert codes[205.0] == []
+    assert codes[95.0 + 0.6 * 110.0] == ["facet_given_mismatch"]
+
+
+def test_film_detected_and_modelled_only_when_present():
+    """A dark film of continuous phase on the faces outside the facets makes the excess
+    integral read low (0.6 of the area, measured); estimated from the image and modelled, the
+    areas come back, and on a stack without a film nothing is added."""
+    true_sheet_grey = 205.0
+    results = {}
+    for film in (False, True):
+        stack, c, r, truth = _pairs_stack(film=film)
+        record = {"mode": "auto"}
+        con, _levels, _model = _measure_pairs(stack, c, r, true_sheet_grey, film=record)
+        ratio = np.median(con.area_mea_um2 / truth["area_true_um2"][_truth_index(con, truth)])
+        results[film] = (record, ratio)
+    off, on = results[False], results[True]
+    assert not off[0]["applied"]
+    assert off[1] == pytest.approx(1.0, abs=0.06)
+    assert on[0]["applied"]
+    # the phantom's film is 0.15 um of continuous phase
+    assert on[0]["thickness_um"] == pytest.approx(0.15, rel=0.4)
+    assert on[1] == pytest.approx(1.0, abs=0.12)
+
+
+def _truth_index(con, truth):
+    lookup = {tuple(p): k for k, p in enumerate(np.sort(truth["contacts"], axis=1))}
+    return np.array([lookup[tuple(p)] for p in np.sort(con.pairs, axis=1)])

@@ -31,8 +31,9 @@ def truncated():
 @pytest.fixture(scope="module")
 def periodic_window():
     """No margin: the window is the periodic box, droplets appear twice across it."""
-    return P.render_intensity(seed=8, box_length_um=24.0, packing_margin_um=0.0,
-                              psf_sigma_um=(0.3, 0.12, 0.12))
+    return P.render_intensity(
+        seed=8, box_length_um=24.0, packing_margin_um=0.0, psf_sigma_um=(0.3, 0.12, 0.12)
+    )
 
 
 def _cap_volume(r, h):
@@ -87,7 +88,8 @@ def test_truncated_sphere_occupancy_is_sphere_minus_caps(truncated):
         # the closed form needs pairwise disjoint caps
         disjoint = all(
             math.acos(np.clip(normals[p] @ normals[q], -1, 1)) > alphas[p] + alphas[q]
-            for p in range(len(normals)) for q in range(p)
+            for p in range(len(normals))
+            for q in range(p)
         )
         if not disjoint:
             continue
@@ -101,8 +103,9 @@ def test_explicit_truncated_triple_closed_form():
     # droplet 0 touched by two droplets on opposite sides: two disjoint caps
     c = [[7.0, 7.0, 7.0], [7.0, 7.0, 12.6], [7.0, 7.0, 1.6]]
     r = [3.0, 2.8, 2.9]
-    _, tr, _ = P.render_intensity(box_length_um=14.0, centres_um=c, radii_um=r,
-                                  shape="truncated_spheres")
+    _, tr, _ = P.render_intensity(
+        box_length_um=14.0, centres_um=c, radii_um=r, shape="truncated_spheres"
+    )
     caps = 0.0
     for k in (1, 2):
         d = abs(c[k][2] - c[0][2])
@@ -125,9 +128,16 @@ def _pair(R=3.0, xi=0.3, ratio=1.05):
 @pytest.mark.parametrize("profile", ["uniform", "graded", "soft_edge"])
 def test_integrated_facet_brightness(shape, profile):
     centres, radii = _pair()
-    common = dict(box_length_um=14.0, centres_um=centres, radii_um=radii, shape=shape,
-                  facet_profile=profile, area_prefactor=1.0, area_exponent=1.0,
-                  area_scatter=0.0)
+    common = dict(
+        box_length_um=14.0,
+        centres_um=centres,
+        radii_um=radii,
+        shape=shape,
+        facet_profile=profile,
+        area_prefactor=1.0,
+        area_exponent=1.0,
+        area_scatter=0.0,
+    )
     with_facet, tr, _ = P.render_intensity(**common)
     without, _, _ = P.render_intensity(**common, facet_grey=95.0)
     at = tr["attrs"]
@@ -152,9 +162,14 @@ def test_integrated_facet_brightness(shape, profile):
 
 
 def test_seed_reproducible():
-    kw = dict(box_length_um=8.0, mean_radius_um=2.0, radius_distribution="bidisperse",
-              packing_margin_um=4.0,
-              psf_model="widefield_tail", film=True)
+    kw = dict(
+        box_length_um=8.0,
+        mean_radius_um=2.0,
+        radius_distribution="bidisperse",
+        packing_margin_um=4.0,
+        psf_model="widefield_tail",
+        film=True,
+    )
     s1, t1, a1 = P.render_phantom(seed=11, **kw)
     s2, t2, a2 = P.render_phantom(seed=11, **kw)
     s3, _, _ = P.render_phantom(seed=12, **kw)
@@ -170,21 +185,24 @@ def test_seed_reproducible():
 # ----------------------------------------------------------------- (d) validation
 
 
-@pytest.mark.parametrize("opts, name", [
-    ({"bogus_um": 1.0}, "bogus_um"),
-    ({"volume_fraction": 0.95}, "volume_fraction"),
-    ({"volume_fraction": "dense"}, "volume_fraction"),
-    ({"shape": "cubes"}, "shape"),
-    ({"psf_model": "airy"}, "psf_model"),
-    ({"psf_sigma_um": (0.6, 0.2)}, "psf_sigma_um"),
-    ({"voxel_size_um": (0.3, 0.2, 2.0)}, "voxel_size_um"),
-    ({"facet_thickness_um": 0.05}, "facet_thickness_um"),
-    ({"supersample": 2.5}, "supersample"),
-    ({"film": "yes"}, "film"),
-    ({"seed": -1}, "seed"),
-    ({"centres_um": [[1.0, 2.0, 3.0]]}, "centres_um"),
-    ({"centres_um": [[1.0, 2.0, 3.0]], "radii_um": [50.0]}, "radii_um"),
-])
+@pytest.mark.parametrize(
+    "opts, name",
+    [
+        ({"bogus_um": 1.0}, "bogus_um"),
+        ({"volume_fraction": 0.95}, "volume_fraction"),
+        ({"volume_fraction": "dense"}, "volume_fraction"),
+        ({"shape": "cubes"}, "shape"),
+        ({"psf_model": "airy"}, "psf_model"),
+        ({"psf_sigma_um": (0.6, 0.2)}, "psf_sigma_um"),
+        ({"voxel_size_um": (0.3, 0.2, 2.0)}, "voxel_size_um"),
+        ({"facet_thickness_um": 0.05}, "facet_thickness_um"),
+        ({"supersample": 2.5}, "supersample"),
+        ({"film": "yes"}, "film"),
+        ({"seed": -1}, "seed"),
+        ({"centres_um": [[1.0, 2.0, 3.0]]}, "centres_um"),
+        ({"centres_um": [[1.0, 2.0, 3.0]], "radii_um": [50.0]}, "radii_um"),
+    ],
+)
 def test_option_errors_are_one_line_and_name_the_option(opts, name):
     with pytest.raises(StackError) as err:
         P.render_phantom(**opts)
@@ -213,8 +231,11 @@ def test_truth_consistency(which, request):
     assert len(pairs) == at["n_contacts"] == len(np.unique(pairs, axis=0))
     # complete: every overlapping pair of truth droplets is a contact, and nothing else
     tree = cKDTree(c)
-    expect = {(i, j) for i, j in tree.query_pairs(2 * r.max())
-              if np.linalg.norm(c[i] - c[j]) < r[i] + r[j]}
+    expect = {
+        (i, j)
+        for i, j in tree.query_pairs(2 * r.max())
+        if np.linalg.norm(c[i] - c[j]) < r[i] + r[j]
+    }
     assert expect == {tuple(p) for p in pairs.tolist()}
     i, j = pairs[:, 0], pairs[:, 1]
     v = c[j] - c[i]
@@ -232,7 +253,9 @@ def test_truth_consistency(which, request):
     free = ~tr["facet_clipped"]
     np.testing.assert_allclose(
         tr["area_cal_um2"][free],
-        a * tr["scatter_factor"][free] * tr["area_true_um2"][free] ** b, rtol=1e-10)
+        a * tr["scatter_factor"][free] * tr["area_true_um2"][free] ** b,
+        rtol=1e-10,
+    )
     if which == "packed":
         assert np.all(tr["scatter_factor"] == 1.0)
     else:  # ln eps ~ N(0, 0.08)
@@ -288,8 +311,9 @@ def test_psf_conserves_brightness_and_has_the_stated_width(model):
         out = P.blur_and_bin(obj, h, comps, s)
         assert out.shape == tuple(n // s for n in obj.shape)
         # total brightness: the sum over voxels times s^3 samples per voxel
-        assert out.sum(dtype=np.float64) * s**3 == pytest.approx(obj.sum(dtype=np.float64),
-                                                                rel=1e-5)
+        assert out.sum(dtype=np.float64) * s**3 == pytest.approx(
+            obj.sum(dtype=np.float64), rel=1e-5
+        )
     delta = np.zeros((120, 96, 96), np.float32)
     delta[60, 48, 48] = 1.0
     psf = P.blur_and_bin(delta, h, comps, 1).astype(np.float64)
