@@ -104,16 +104,18 @@ def run_bench(output, quick=False, box_length_um=32.0, seed=1, rows=None):
         fh.write(
             f"# emulsion-fit bench (version {__version__}, box {box_length_um} um, seed {seed})\n\n"
         )
-        fh.write("| " + " | ".join(cols) + " |\n|" + "---|" * len(cols) + "\n")
-        for r in results:
-            cells = []
-            for c in cols:
-                v = r.get(c, "")
-                cells.append(f"{v:.3f}" if isinstance(v, float) else str(v))
-            if "error" in r:
-                cells[1] = "error: " + r["error"][:60]
-            fh.write("| " + " | ".join(cells) + " |\n")
+        _markdown_table(fh, cols, results, error_column=1)
     return results
+
+
+def _markdown_table(fh, cols, rows, error_column):
+    """Rows as a Markdown table; a row that failed shows its error in ``error_column``."""
+    fh.write("| " + " | ".join(cols) + " |\n|" + "---|" * len(cols) + "\n")
+    for r in rows:
+        cells = [f"{r[c]:.3f}" if isinstance(r.get(c), float) else str(r.get(c, "")) for c in cols]
+        if r.get("error"):
+            cells[error_column] = "error: " + str(r["error"])[:80]
+        fh.write("| " + " | ".join(cells) + " |\n")
 
 
 #: imaging conditions of the robustness table (issue 9), none of which the analysis is told
@@ -374,13 +376,5 @@ def _write_robustness(base, rows, box_length_um, seed, cpu):
             "warnings",
             "wall_time_s",
         ]
-        fh.write("| " + " | ".join(cols) + " |\n|" + "---|" * len(cols) + "\n")
-        for r in rows:
-            cells = []
-            for c in cols:
-                v = r.get(c, "")
-                cells.append(f"{v:.3f}" if isinstance(v, float) else str(v))
-            if "error" in r:
-                cells[-2] = "error: " + str(r["error"])[:80]
-            fh.write("| " + " | ".join(cells) + " |\n")
+        _markdown_table(fh, cols, rows, error_column=-2)
     return rows, summary

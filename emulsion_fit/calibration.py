@@ -29,7 +29,7 @@ import numpy as np
 from scipy import ndimage
 
 from . import StackError
-from .annealing import _occ
+from .annealing import _bbox, _occ
 
 
 @dataclass
@@ -150,11 +150,7 @@ def _classify(n_edge, n_inside, owner, params, s2, width, vox):
     smax = math.sqrt(max(s2[0], max(s2[1], s2[2])))
     for i in range(params.shape[0]):
         cz, cy, cx, R = params[i, 0], params[i, 1], params[i, 2], params[i, 3]
-        c = (cz, cy, cx)
-        reach = width * smax
-        for a in range(3):
-            lo[a] = max(0, int(math.floor((c[a] - R - reach) / vox[a] - 0.5)))
-            hi[a] = min(dims[a], int(math.ceil((c[a] + R + reach) / vox[a] + 0.5)) + 1)
+        _bbox(cz, cy, cx, R + width * smax, vox, dims, lo, hi)
         for iz in range(lo[0], hi[0]):
             dz = (iz + 0.5) * vox[0] - cz
             for iy in range(lo[1], hi[1]):

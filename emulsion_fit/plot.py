@@ -33,13 +33,15 @@ def plot_figures(
 
         raise StackError(f"plot: slice {k} outside [0, {stack.shape[0] - 1}]")
     lv = law["fit_report"]["grey_levels"]
+    # the PSF the fit used (estimated from the stack unless given)
+    psf = law["fit_report"].get("calibration", {}).get("psf_sigma_um", stack.psf_sigma_um)
     fig, axes = plt.subplots(1, 3, figsize=(12, 4.3))
     imgs = []
     for stage in ("initial", "annealed"):
         m = render_image_model(
             stack.shape,
             stack.voxel_size_um,
-            stack.psf_sigma_um,
+            psf,
             res[f"droplets/{stage}_centres_um"],
             res[f"droplets/{stage}_radii_um"],
             lv["background"],

@@ -248,7 +248,14 @@ def _measure_pairs(stack, c, r, facet_grey, film=None):
     )
 
 
-@pytest.mark.parametrize("assumed_grey", [205.0, 160.0, 280.0])
+@pytest.mark.parametrize(
+    "assumed_grey",
+    [
+        pytest.param(205.0, marks=pytest.mark.slow),
+        160.0,
+        pytest.param(280.0, marks=pytest.mark.slow),
+    ],
+)
 def test_facet_sheet_from_resolved_facets(assumed_grey):
     """Whatever facet grey level the areas are first measured with (the true one, or a
     sheet brightness 40 % too dark or 70 % too bright), the pipeline's calibration loop

@@ -59,7 +59,7 @@ def test_saturated_facets_are_flagged_and_left_out(small_pair_stack):
     )
     assert (stack.image == 255).any()
     lv = estimate_grey_levels(stack)
-    con, _ = _measure(
+    con, _, _ = _measure(
         stack, truth["centres_um"], truth["radii_um"], weight_map(stack, lv), lv.noise, 900.0, 0.4
     )
     assert con.saturated.any()
