@@ -162,7 +162,8 @@ def robustness_conditions(n_per_generator, seed=0):
                 c["film"] = False
                 c["facet_profile"] = "uniform"
             rows.append({k2: (round(v, 4) if isinstance(v, float) else v) for k2, v in c.items()})
-    return rows
+    # generators alternate, so that a table cut short still holds both
+    return [rows[k + g * n_per_generator] for k in range(n_per_generator) for g in range(2)]
 
 
 def render_condition(c, box_length_um):
