@@ -178,7 +178,12 @@ def _calibration_lines(cal):
             f"+- {se[1]:.3f} um (reduced chi^2 {psf['reduced_chi2']:.2f})"
         )
     else:
-        line = f"PSF given: {cal.get('psf_sigma_um')} um"
+        line = f"PSF {cal.get('psf_source')}: {cal.get('psf_sigma_um')} um"
+        if psf:
+            line += (
+                f" (estimate from the droplet edges {np.round(psf['psf_sigma_um'], 3).tolist()} "
+                f"um, reduced chi^2 {psf['reduced_chi2']:.2f})"
+            )
     if cal.get("psf_stated_source") not in (None, "default"):
         line += f"; the file states {cal['psf_stated_um']} um"
     out = [line]
@@ -371,8 +376,9 @@ def build_parser():
         type=_positive("psf-sigma"),
         nargs=3,
         metavar=("SZ", "SY", "SX"),
-        help="Gaussian PSF sigmas in um; default: estimated from the droplets' free surfaces "
-        "(a PSF the file states is only compared with the estimate)",
+        help="Gaussian PSF sigmas in um; default: the file's psf_sigma_um if it states one, "
+        "else estimated from the droplets' free surfaces (a given PSF is compared with the "
+        "estimate)",
     )
     f.add_argument(
         "--sweeps",

@@ -322,7 +322,8 @@ def _measure(
 
 
 def _calibrate_psf(stack, levels, centres_um, radii_um, opt):
-    """The PSF given (``psf_sigma_um``) or estimated from the droplets' free surfaces.
+    """The PSF given (``psf_sigma_um``), stated by the file, or else estimated from the
+    droplets' free surfaces (and then estimated anyway, as a check).
 
     Returns the stack carrying that PSF, the calibration record, and the droplets to start
     the annealing from (refined by the edge fit when the PSF was estimated).
@@ -334,14 +335,17 @@ def _calibrate_psf(stack, levels, centres_um, radii_um, opt):
         psf_stated_um=[float(v) for v in stack.psf_sigma_um],
         psf_stated_source=stated,
     )
-    given = opt["psf_sigma_um"] is not None
+    # a PSF the user gives, or the file states, is used; the estimate is then only a check
+    given = opt["psf_sigma_um"] is not None or stated == "file"
     if given:
-        stack = dataclasses.replace(stack, psf_sigma_um=np.asarray(opt["psf_sigma_um"], float))
+        if opt["psf_sigma_um"] is not None:
+            stack = dataclasses.replace(stack, psf_sigma_um=np.asarray(opt["psf_sigma_um"], float))
         record.update(
-            psf_source="given",
-            psf_given_um=[float(v) for v in stack.psf_sigma_um],
+            psf_source="given" if opt["psf_sigma_um"] is not None else "file",
             psf_sigma_um=[float(v) for v in stack.psf_sigma_um],
         )
+        if opt["psf_sigma_um"] is not None:
+            record["psf_given_um"] = record["psf_sigma_um"]
     from .annealing import model_sum, unexplained_mask
 
     weight = weight_map(stack, levels).astype(bool)
