@@ -171,8 +171,9 @@ def _classify(n_edge, n_inside, owner, params, s2, width, vox):
 
 
 @numba.njit(cache=True)
-def _edge_model(flat, owner, params, s2, vox, bg, contrast, ny, nx, out, jac):
-    """Model bg + contrast occ_owner at the selected voxels, and (if jac has rows) its
+def _edge_model(flat, owner, other, params, s2, vox, bg, contrast, ny, nx, out, jac):
+    """Model bg + contrast min(1, occ_owner + other) at the selected voxels (``other``: the
+    blurred tails of every other droplet there, held fixed), and (if jac has rows) its
     derivatives with respect to the owner's (z, y, x, R) and (ln s_z, ln s_xy, bg, contrast)."""
     h = 1e-4
     want = jac.shape[0] > 0
@@ -184,8 +185,15 @@ def _edge_model(flat, owner, params, s2, vox, bg, contrast, ny, nx, out, jac):
         dx = (f % nx + 0.5) * vox[2] - params[i, 2]
         R = params[i, 3]
         o = _occ(dz, dy, dx, R, s2[0], s2[1], s2[2])
-        out[k] = bg + contrast * o
+        m = min(1.0, o + other[k])
+        out[k] = bg + contrast * m
         if not want:
+            continue
+        if o + other[k] >= 1.0:
+            for a in range(6):
+                jac[k, a] = 0.0
+            jac[k, 6] = 1.0
+            jac[k, 7] = 1.0
             continue
         # moving the centre by +h moves the voxel by -h relative to it
         jac[k, 0] = contrast * (_occ(dz - h, dy, dx, R, s2[0], s2[1], s2[2]) - o) / h
@@ -197,7 +205,7 @@ def _edge_model(flat, owner, params, s2, vox, bg, contrast, ny, nx, out, jac):
         jac[k, 4] = contrast * (_occ(dz, dy, dx, R, s2[0] + e, s2[1], s2[2]) - o) / e
         jac[k, 5] = contrast * (_occ(dz, dy, dx, R, s2[0], s2[1] + e, s2[2] + e) - o) / e
         jac[k, 6] = 1.0
-        jac[k, 7] = o
+        jac[k, 7] = m
 
 
 def edge_voxels(stack, centres_um, radii_um, weight, sigma_um, width=2.5):
@@ -354,7 +362,21 @@ def _fit_edges(
             [bg0, contrast0],
         ]
     )
-    x, chi2_each, cov_global = _levenberg_marquardt(stack, flat, local, len(used), x, y, w)
+    # the other droplets' blurred tails at these voxels (percent-level in narrow gaps, where
+    # the z blur reaches across): held fixed at the current droplets and PSF
+    from .annealing import model_sum
+
+    vox = np.asarray(stack.voxel_size_um, float)
+    total = model_sum(stack.shape, c0, r0, vox, sig0).reshape(-1)[flat]
+    own = np.empty(len(flat))
+    s2 = np.array([sig0[0] ** 2, sig0[1] ** 2, sig0[2] ** 2]) + vox**2 / 12
+    ny, nx = stack.shape[1], stack.shape[2]
+    params = np.ascontiguousarray(np.hstack([c0[used], r0[used, None]]))
+    _edge_model(
+        flat, local, np.zeros(len(flat)), params, s2, vox, 0.0, 1.0, ny, nx, own, np.empty((0, 8))
+    )
+    other = np.clip(total - own, 0.0, None)
+    x, chi2_each, cov_global = _levenberg_marquardt(stack, flat, local, other, len(used), x, y, w)
     # droplets the sphere model does not explain (merged detections, missed neighbours) would
     # bend the PSF to fit them: leave out those far above the median misfit, refit once
     bad = chi2_each > 4 * np.median(chi2_each)
@@ -364,9 +386,12 @@ def _fit_edges(
         remap = -np.ones(len(used), np.int64)
         remap[good] = np.arange(len(good))
         flat, local, y, w = flat[keep], remap[local[keep]], y[keep], w[keep]
+        other = other[keep]
         xg = np.concatenate([x[: 4 * len(used)].reshape(-1, 4)[good].ravel(), x[4 * len(used) :]])
         used = used[good]
-        x, chi2_each, cov_global = _levenberg_marquardt(stack, flat, local, len(used), xg, y, w)
+        x, chi2_each, cov_global = _levenberg_marquardt(
+            stack, flat, local, other, len(used), xg, y, w
+        )
     nd = len(used)
     dof = max(len(flat) - len(x), 1)
     per = np.bincount(local, minlength=nd)
@@ -389,7 +414,7 @@ def _fit_edges(
     )
 
 
-def _levenberg_marquardt(stack, flat, local, nd, x, y, w, max_iterations=40, tolerance=1e-7):
+def _levenberg_marquardt(stack, flat, local, other, nd, x, y, w, max_iterations=40, tolerance=1e-7):
     """Weighted least squares of the edge model: per-droplet (z, y, x, R) blocks plus four
     global parameters (ln s_z, ln s_xy, bg, contrast), solved through the Schur complement of
     the block-diagonal droplet part (the normal matrix is block arrowhead).
@@ -407,7 +432,9 @@ def _levenberg_marquardt(stack, flat, local, nd, x, y, w, max_iterations=40, tol
         p = np.ascontiguousarray(x[: 4 * nd].reshape(nd, 4))
         sz, sxy = np.exp(x[4 * nd]), np.exp(x[4 * nd + 1])
         s2 = np.array([sz * sz, sxy * sxy, sxy * sxy]) + vox**2 / 12
-        _edge_model(flat, local, p, s2, vox, x[-2], x[-1], ny, nx, out, J if want_jac else J[:0])
+        _edge_model(
+            flat, local, other, p, s2, vox, x[-2], x[-1], ny, nx, out, J if want_jac else J[:0]
+        )
         if want_jac:
             J[:, 4] *= 2 * sz * sz
             J[:, 5] *= 2 * sxy * sxy
