@@ -1,4 +1,4 @@
-"""Imaging calibration estimated from the stack itself: noise, PSF and grey levels.
+"""Imaging calibration estimated from the stack itself: noise, PSF, grey levels, facets.
 
 Nothing the analysis assumes about the microscope has to come from our own synthesiser.
 
@@ -7,8 +7,9 @@ var(I) = g I + c and measure it from differences of neighbouring voxels along x 
 regions of two classes (deep background, deep droplet interior): a difference of two
 independent voxels has twice the voxel variance, and flat regions carry no signal gradient.
 
-PSF and levels from the edge spread. Where a droplet faces the continuous phase and no other
-droplet is within reach of the blur, the image is the blurred step of one sphere,
+PSF and levels from the edge spread. Where a voxel lies in one droplet's edge and in no other
+droplet's edge nor deep inside another, the image is the blurred step of one sphere (plus the
+other droplets' faint tails, held fixed),
 I = I_bg + (I_drop - I_bg) occ(x; c, R, Sigma), with occ the closed form used by the annealing
 (``annealing._occ``: Gaussian PSF plus voxel averaging, curvature included) and
 Sigma = diag(s_z^2, s_xy^2, s_xy^2) + diag(d^2)/12. A joint weighted least-squares fit of every
@@ -17,6 +18,9 @@ voxels separates the edge width (the PSF) from the edge position (the radius). T
 PSF is taken as symmetric (s_y = s_x), as for any objective with a round pupil. The reduced
 chi^2 of that fit with the measured noise model is the goodness of fit of the droplet image
 model: a PSF that is not Gaussian, or droplets that are not spheres, raise it above 1.
+
+Facet sheet brightness from the resolved facets (:func:`calibrate_facet_sheet`): the in-plane
+extent of a facet larger than the blur gives its area whatever its brightness.
 """
 
 from __future__ import annotations
