@@ -772,6 +772,16 @@ def _in_face(y0, y1, y2, a, skip_face, rp, offs, kinds, tab, face):
 
 
 @njit(cache=True)
+def _on_shared_face(y0, y1, y2, a, b, f, fvec, rp, offs, kinds, tab, face):
+    """The point (relative to droplet a) lies on face f as seen from a and from b."""
+    if not _in_face(y0, y1, y2, a, f, rp, offs, kinds, tab, face):
+        return False
+    return _in_face(
+        y0 - fvec[f, 0], y1 - fvec[f, 1], y2 - fvec[f, 2], b, f, rp, offs, kinds, tab, face
+    )
+
+
+@njit(cache=True)
 def _face_point(kind, tab, e, xx, yy, b1, b2):
     """Lambert equal-area map: point of the face at Lambert-plane coordinates (xx, yy)."""
     s = math.sqrt(xx * xx + yy * yy)
@@ -833,20 +843,7 @@ def _face_areas(fa, fb, frow, fvec, s_lim, rp, offs, kinds, tab, face, ns, out):
                     continue
                 n_disc += 1
                 y0, y1, y2 = _face_point(kinds[e], tab, e, xx, yy, b1, b2)
-                if not _in_face(y0, y1, y2, a, f, rp, offs, kinds, tab, face):
-                    continue
-                if not _in_face(
-                    y0 - fvec[f, 0],
-                    y1 - fvec[f, 1],
-                    y2 - fvec[f, 2],
-                    b,
-                    f,
-                    rp,
-                    offs,
-                    kinds,
-                    tab,
-                    face,
-                ):
+                if not _on_shared_face(y0, y1, y2, a, b, f, fvec, rp, offs, kinds, tab, face):
                     continue
                 cnt += 1
         # normalised by the disc's own sample count: exact for an unclipped face
@@ -985,20 +982,7 @@ def _paint_facets(
                     val = lat * math.exp(-0.5 * (h / sig_n) ** 2)
                     if val < 1e-7:
                         continue
-                    if not _in_face(y0, y1, y2, a, f, rp, offs, kinds, tab, face):
-                        continue
-                    if not _in_face(
-                        y0 - fvec[f, 0],
-                        y1 - fvec[f, 1],
-                        y2 - fvec[f, 2],
-                        b,
-                        f,
-                        rp,
-                        offs,
-                        kinds,
-                        tab,
-                        face,
-                    ):
+                    if not _on_shared_face(y0, y1, y2, a, b, f, fvec, rp, offs, kinds, tab, face):
                         continue
                     obj[iz, iy, ix] += amp * val
 
