@@ -1,5 +1,5 @@
-"""Command line: ``dem run``, ``dem study``, ``dem analyze``, ``dem measure``, ``dem plot``,
-``dem bench``, ``dem demo``.
+"""Command line: ``dem run``, ``dem study``, ``dem analyze``, ``dem measure``, ``dem export``,
+``dem plot``, ``dem bench``, ``dem demo``.
 
 Errors in inputs print one line naming the file, the field and the allowed range, and
 exit with status 2; a blow-up exits with status 3 after saving the last good state.
@@ -103,18 +103,10 @@ def _format_summary(s):
 def cmd_measure(args):
     from . import io
     from .protocol import summarize
-    from .scene import load_scene, parse_scene
 
     position, radius, box, extras = io.read_packing(args.packing)
-    if args.scene:
-        scene = load_scene(args.scene)
-    elif "scene_toml" in extras:
-        scene = parse_scene(
-            extras["scene_toml"],
-            source=f"{args.packing} (stored scene)",
-            law_data=extras["law_data"],
-        )
-    else:
+    scene = io.packing_scene(args.packing, extras, args.scene)
+    if scene is None:
         raise UsageError(
             f"{args.packing} has no stored scene: give --scene SCENE.toml for the "
             "material and contact law"
@@ -127,6 +119,14 @@ def cmd_measure(args):
     else:
         for k, v in summary.items():
             print(f"{k:40s} {v}")
+    return 0
+
+
+def cmd_export(args):
+    from .io_formats import export
+
+    for path in export(args.inputs, args.output, args.format, args.scene):
+        print(path)
     return 0
 
 
@@ -299,6 +299,28 @@ def main(argv=None):
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_measure)
 
+    p = sub.add_parser(
+        "export", help="write packing or run files as extended XYZ, LAMMPS dump or contact CSV"
+    )
+    p.add_argument(
+        "inputs",
+        nargs="+",
+        metavar="FILE",
+        help="packing or run files (HDF5), one frame each, in the order given",
+    )
+    p.add_argument(
+        "-o",
+        "--output",
+        required=True,
+        help="output file: .xyz (extended XYZ), .dump or .lammpstrj (LAMMPS text dump), "
+        ".csv (contact list); dumps and contact lists get a sidecar OUT.json",
+    )
+    p.add_argument(
+        "--format", choices=("xyz", "lammps-dump", "contacts-csv"), help="overrides the suffix"
+    )
+    p.add_argument("--scene", help="scene file giving material and contact law")
+    p.set_defaults(func=cmd_export)
+
     p = sub.add_parser("bench", help="time the force and integration loop")
     p.add_argument("--n", type=int, default=10_000, help="particles (default 10000)")
     p.add_argument(
@@ -352,12 +374,13 @@ def main(argv=None):
 
     args = parser.parse_args(argv)
     from .io import PackingFileError
+    from .io_formats import FormatError
     from .laws import LawFileError
     from .scene import SceneError
 
     try:
         return args.func(args)
-    except (SceneError, LawFileError, PackingFileError, UsageError) as err:
+    except (SceneError, LawFileError, PackingFileError, FormatError, UsageError) as err:
         print(f"dem {args.command}: error: {err}", file=sys.stderr)
         return 2
 

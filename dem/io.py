@@ -205,6 +205,37 @@ def _check_same_path(stored, scene, path):
             )
 
 
+def packing_scene(path, extras, scene_file=None):
+    """The scene that gives a packing its material and contact law.
+
+    Parameters
+    ----------
+    path : path-like
+        The packing or run file, named in error messages.
+    extras : dict
+        The ``extras`` :func:`read_packing` returned for it.
+    scene_file : path-like, optional
+        A scene file; it takes precedence over the scene a run file stores.
+
+    Returns
+    -------
+    Scene or None
+        None for a minimal packing file read without ``scene_file``.
+    """
+    from .scene import load_scene
+
+    if scene_file is not None:
+        return load_scene(scene_file)
+    if "scene_toml" not in extras:
+        return None
+    try:
+        return parse_scene(
+            extras["scene_toml"], source=f"{path} (stored scene)", law_data=extras["law_data"]
+        )
+    except SceneError as err:
+        raise PackingFileError(str(err)) from None
+
+
 def read_packing(path):
     """Read ``(position (N,3) m, radius (N,) m, box_length m, extras)`` from a packing file.
 
