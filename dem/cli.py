@@ -218,6 +218,7 @@ def cmd_demo(args):
 
 
 def cmd_study(args):
+    from .study.executors import ClusterError, require_distributed
     from .study.runner import StudyLocked, StudyMismatch, run_study
     from .study.studyfile import load_study
 
@@ -226,13 +227,31 @@ def cmd_study(args):
     study = load_study(args.study or PRESETS / f"{args.preset}.toml")
     if args.workers is not None and args.workers < 1:
         raise UsageError(f"dem study --workers {args.workers}: must be at least 1")
+    if args.scheduler is not None:
+        if args.workers is not None:
+            raise UsageError(
+                "dem study --workers sizes the local process pool; with --scheduler the "
+                "cluster's workers run the jobs (dask worker --nworkers N)"
+            )
+        try:
+            require_distributed()
+        except ClusterError as err:
+            raise UsageError(str(err)) from None
+    where = f"Dask cluster at {args.scheduler}" if args.scheduler else "local worker processes"
     print(
-        f"dem {__version__}: study {study.name}, {len(study.series)} series -> {args.output}",
+        f"dem {__version__}: study {study.name}, {len(study.series)} series -> {args.output} "
+        f"({where})",
         file=sys.stderr,
     )
     try:
-        result = run_study(study, args.output, workers=args.workers or 0, progress=not args.quiet)
-    except (StudyLocked, StudyMismatch) as err:
+        result = run_study(
+            study,
+            args.output,
+            workers=args.workers or 0,
+            progress=not args.quiet,
+            scheduler=args.scheduler,
+        )
+    except (StudyLocked, StudyMismatch, ClusterError) as err:
         raise UsageError(str(err)) from None
     series = result["series"]
     for _, s in series.iterrows():
@@ -354,6 +373,12 @@ def main(argv=None):
     p.add_argument("--preset", choices=("quick", "standard", "paper"), help="a bundled study")
     p.add_argument("-o", "--output", required=True, help="study directory (resumable)")
     p.add_argument("--workers", type=int, help="worker processes (default: all cores)")
+    p.add_argument(
+        "--scheduler",
+        metavar="ADDRESS",
+        help="send the runs to this dask.distributed scheduler (tcp://HOST:8786) instead of "
+        "local worker processes; every worker must see DIR at the same path",
+    )
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_study)
 

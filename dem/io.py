@@ -10,6 +10,7 @@ a run killed while writing keeps its previous checkpoint.
 
 from __future__ import annotations
 
+import dataclasses
 import datetime as _dt
 import json
 import os
@@ -154,7 +155,9 @@ def resume(path, threads=None, scene=None) -> Run:
         if scene is not None:
             _check_same_path(stored, scene, path)
         else:
-            scene = stored
+            # the run keeps the provenance it started with: a resumed run writes the file
+            # an uninterrupted one writes
+            scene = dataclasses.replace(stored, source=str(f.attrs["scene_source"]))
         g = f["state"]
         frictional = "angular_velocity" in g
         state = State(

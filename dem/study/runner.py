@@ -20,9 +20,9 @@ independent ``dem run`` of that scene makes.
 again replays the same decisions: finished packings are read, not run; a packing or a
 compression killed half way resumes from its last checkpoint.
 
-Jobs run in worker processes started with ``spawn`` (numba's OpenMP layer is not fork-safe),
-each with ``cores // workers`` threads; the chunking of the force sums is the scene's
-``[run] threads``, so the numbers do not depend on the number of workers.
+Jobs run in local worker processes or on a Dask cluster (:mod:`dem.study.executors`); the
+chunking of the force sums is the scene's ``[run] threads``, so the numbers depend neither
+on the number of workers nor on where they run.
 """
 
 from __future__ import annotations
@@ -30,11 +30,9 @@ from __future__ import annotations
 import datetime as _dt
 import json
 import math
-import multiprocessing
 import os
 import shutil
 import time
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -44,6 +42,7 @@ import pandas as pd
 from tqdm import tqdm
 
 from .. import __version__
+from .executors import DaskCluster, ProcessPool
 from .index import packing_row, verdict_of
 from .studyfile import Series, Study
 
@@ -102,8 +101,8 @@ def compress_job(spec: dict) -> dict:
         path_phi_min = spec["path_phi_min"]
 
         def writer(r):
-            io.write_run(target, r)
             _stop_if_orphaned(spec)
+            io.write_run(target, r)
             s = r.state
             if s.stage == "compress" and s.step % r.scene.run.checkpoint_interval_steps == 0:
                 if r.timeseries["phi"][-1] >= path_phi_min:
@@ -166,8 +165,8 @@ def packing_job(spec: dict) -> dict:
     run.annotations = {"study_series": spec["series"], "study_role": spec["role"]}
 
     def writer(r):
-        io.write_run(out, r)
         _stop_if_orphaned(spec)
+        io.write_run(out, r)
 
     try:
         run.execute(writer=writer, progress=False)
@@ -177,12 +176,12 @@ def packing_job(spec: dict) -> dict:
 
 
 def _stop_if_orphaned(spec):
-    """End a worker whose study was killed (``kill -9`` of the main process leaves the
-    workers running): right after a checkpoint, so that the resumed study, which may run
-    the same packing, never races it for the file."""
-    study = spec.get("study_pid")
-    if study is not None and os.getppid() != study:
-        os._exit(1)
+    """Stop a job whose study is gone, before it writes its next checkpoint, so that the
+    resumed study, which may run the same packing, never races it for the file (the guard
+    comes from the executor: :mod:`dem.study.executors`)."""
+    guard = spec.get("guard")
+    if guard is not None:
+        guard()
 
 
 def _diagnosis(path) -> str:
@@ -238,7 +237,6 @@ class SeriesDriver:
             "path_states": self.path_states,
             "series": s.key,
             "role": role,
-            "study_pid": os.getpid(),
         }
         return Job("packing", spec, f"{s.key} phi={phi:.5f}")
 
@@ -255,7 +253,6 @@ class SeriesDriver:
             "base_dir": s.base_dir,
             "path_phi_min": st.path_phi_min,
             "series": s.key,
-            "study_pid": os.getpid(),
         }
         (summary,) = yield [Job("compress", spec, f"{s.key} compression")]
         if "failed" in summary:
@@ -339,19 +336,6 @@ class SeriesDriver:
 
 
 # -- the study ------------------------------------------------------------------------------
-def _spawn_pool(workers, threads_per_worker):
-    # children inherit the environment: numba reads its thread count at import
-    previous = os.environ.get("NUMBA_NUM_THREADS")
-    os.environ["NUMBA_NUM_THREADS"] = str(threads_per_worker)
-    try:
-        return ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"))
-    finally:
-        if previous is None:
-            os.environ.pop("NUMBA_NUM_THREADS")
-        else:
-            os.environ["NUMBA_NUM_THREADS"] = previous
-
-
 def _write_csv(frame: pd.DataFrame, path: Path):
     tmp = path.with_name(path.name + ".tmp")
     frame.to_csv(tmp, index=False)
@@ -389,9 +373,32 @@ def _lock(out: Path):
     return handle
 
 
-def run_study(study: Study, out, workers=0, progress=True) -> dict:
-    """Run (or continue) ``study`` in directory ``out``; returns the index and series tables."""
+def run_study(study: Study, out, workers=0, progress=True, scheduler=None) -> dict:
+    """Run (or continue) ``study`` in directory ``out``; returns the index and series tables.
+
+    Parameters
+    ----------
+    study : Study
+    out : path-like
+        The study directory (created; a study already in it is continued).
+    workers : int
+        Local worker processes (0: one per core); ignored with ``scheduler``.
+    progress : bool
+        Show a progress bar.
+    scheduler : str, optional
+        Address of a ``dask.distributed`` scheduler to send the jobs to instead. The
+        directory is then taken as an absolute path, which every worker must see.
+
+    Returns
+    -------
+    dict
+        ``index`` (one row per packing), ``series`` (one row per series; both
+        DataFrames) and ``wall_s``, this invocation's wall time (s).
+    """
     out = Path(out)
+    if scheduler is not None:
+        # workers run in other directories, maybe on other machines
+        out = out.absolute()
     out.mkdir(parents=True, exist_ok=True)
     lock = _lock(out)
     (out / "study.toml").write_text(study.text)
@@ -402,9 +409,11 @@ def run_study(study: Study, out, workers=0, progress=True) -> dict:
     drivers = [
         SeriesDriver(study, s, out, law_file if s.law_file_fitted else None) for s in study.series
     ]
-    cores = os.cpu_count() or 1
-    workers = workers or cores
-    pool = _spawn_pool(workers, max(1, cores // workers))
+    try:
+        executor = DaskCluster(scheduler, out) if scheduler is not None else ProcessPool(workers)
+    except BaseException:
+        lock.close()
+        raise
     gens = {}
     for d in drivers:
         gens[d] = d.jobs()
@@ -432,13 +441,13 @@ def run_study(study: Study, out, workers=0, progress=True) -> dict:
         for d in drivers:
             advance(d, None)
         while queue or running:
-            while queue and len(running) < workers:
+            slots = executor.slots
+            while queue and len(running) < slots:
                 driver, k, job = queue.pop(0)
                 fn = compress_job if job.kind == "compress" else packing_job
-                running[pool.submit(fn, job.spec)] = (driver, k, job)
+                running[executor.submit(fn, job.spec, job.label)] = (driver, k, job)
             bar.set_postfix_str("running: " + ", ".join(j.label for _, _, j in running.values()))
-            finished, _ = wait(list(running), return_when=FIRST_COMPLETED)
-            for fut in finished:
+            for fut in executor.wait_any(list(running)):
                 driver, k, job = running.pop(fut)
                 result = fut.result()
                 bar.update(1)
@@ -450,9 +459,10 @@ def run_study(study: Study, out, workers=0, progress=True) -> dict:
                 if all(r is not None for r in slot):
                     del waiting[driver]
                     advance(driver, slot)
+        described = executor.describe()
     finally:
         bar.close()
-        pool.shutdown(cancel_futures=True)
+        executor.close()
         lock.close()
     index = pd.DataFrame(rows)
     series = pd.DataFrame([d.summary() for d in drivers])
@@ -465,25 +475,11 @@ def run_study(study: Study, out, workers=0, progress=True) -> dict:
         "version": __version__,
         "finished": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
         "wall_s_this_invocation": wall,
-        "workers": workers,
-        "threads_per_worker": max(1, cores // workers),
-        "cpu": _cpu_model(),
+        **described,
         "law_file": str(law_file) if law_file else None,
     }
     (out / "study_info.json").write_text(json.dumps(info, indent=1))
     return {"index": index, "series": series, "wall_s": wall}
-
-
-def _cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    import platform
-
-    return platform.processor() or "unknown"
 
 
 __all__ = ["run_study", "packing_job", "compress_job", "bracket", "verdict_of"]

@@ -133,3 +133,44 @@ sample_interval_steps = {sample}
 checkpoint_interval_steps = {checkpoint}
 threads = 1
 """
+
+
+# A study small enough for tests: one emulsion series located by scan, bisection and ladder
+STUDY = """
+[study]
+name = "tiny"
+phi_resolution = 4e-3
+path_phi_min = 0.45
+scan_step = 0.02
+[study.ladder]
+delta_phi_min = 2e-3
+delta_phi_max = 0.03
+count = 2
+[[series]]
+name = "em"
+scene = "scene.toml"
+laws = ["emulsion"]
+compression_rates_diameter_per_step = [1e-3]
+seeds = [3]
+phi_max = 0.72
+"""
+
+
+def tiny_study(tmp_path):
+    """The study file of one auto series of 100 droplets (about 15 packings, 10 s on one
+    core) and its scene, written into ``tmp_path``."""
+    text = scene_text(
+        "emulsion",
+        count=100,
+        target_phi=0.72,
+        rate=1e-3,
+        max_steps=16000,
+        window=3000,
+        tolerance=2e-3,
+        sample=250,
+        checkpoint=1000,
+        seed=3,
+    )
+    (tmp_path / "scene.toml").write_text(text)
+    (tmp_path / "study.toml").write_text(STUDY)
+    return tmp_path / "study.toml"

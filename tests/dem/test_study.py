@@ -17,7 +17,7 @@ from dem.study.index import packing_row
 from dem.study.runner import bracket, compress_job, packing_job, run_study
 from dem.study.studyfile import load_study, parse_study
 
-from .builders import scene_text
+from .builders import STUDY, scene_text, tiny_study
 
 
 def _scene(law, target, **kw):
@@ -127,48 +127,10 @@ def test_bracket_takes_the_highest_unjammed_below_the_lowest_jammed():
     assert np.isnan(bracket(rows[:1])[1])
 
 
-STUDY = """
-[study]
-name = "tiny"
-phi_resolution = 4e-3
-path_phi_min = 0.45
-scan_step = 0.02
-[study.ladder]
-delta_phi_min = 2e-3
-delta_phi_max = 0.03
-count = 2
-[[series]]
-name = "em"
-scene = "scene.toml"
-laws = ["emulsion"]
-compression_rates_diameter_per_step = [1e-3]
-seeds = [3]
-phi_max = 0.72
-"""
-
-
-def _tiny_study(tmp_path):
-    text = scene_text(
-        "emulsion",
-        count=100,
-        target_phi=0.72,
-        rate=1e-3,
-        max_steps=16000,
-        window=3000,
-        tolerance=2e-3,
-        sample=250,
-        checkpoint=1000,
-        seed=3,
-    )
-    (tmp_path / "scene.toml").write_text(text)
-    (tmp_path / "study.toml").write_text(STUDY)
-    return tmp_path / "study.toml"
-
-
 def test_study_locates_phi_c_and_lists_every_packing(tmp_path):
     """An auto series brackets phi_c between an unjammed and a jammed packing to the
     resolution asked (or says why not), and the index has one row per run file."""
-    study = load_study(_tiny_study(tmp_path))
+    study = load_study(tiny_study(tmp_path))
     result = run_study(study, tmp_path / "out", workers=1, progress=False)
     index, series = result["index"], result["series"].iloc[0]
     files = sorted((tmp_path / "out" / study.series[0].key).glob("phi_*.h5"))
@@ -198,7 +160,7 @@ def test_study_locates_phi_c_and_lists_every_packing(tmp_path):
 
 
 def test_a_study_killed_with_sigkill_resumes_without_rerunning_finished_packings(tmp_path):
-    study_file = _tiny_study(tmp_path)
+    study_file = tiny_study(tmp_path)
     out = tmp_path / "out"
     cmd = [
         sys.executable,
@@ -250,7 +212,7 @@ def test_a_study_killed_with_sigkill_resumes_without_rerunning_finished_packings
     ],
 )
 def test_bad_study_files_name_the_field_and_range(tmp_path, edit, message):
-    path = _tiny_study(tmp_path)
+    path = tiny_study(tmp_path)
     with pytest.raises(Exception, match=message):
         parse_study(STUDY.replace(*edit), source=str(path), base_dir=tmp_path)
 
@@ -315,7 +277,7 @@ def test_free_spin_is_not_relaxation_but_spin_that_trades_energy_is():
 def test_dem_study_and_analyze_refuse_bad_input_with_one_line_and_status_2(tmp_path, capsys):
     from dem.cli import main
 
-    path = _tiny_study(tmp_path)
+    path = tiny_study(tmp_path)
     path.write_text(STUDY.replace("scan_step = 0.02", "scan_step = -1"))
     assert main(["study", str(path), "-o", str(tmp_path / "out")]) == 2
     err = capsys.readouterr().err.strip()
@@ -350,7 +312,7 @@ def test_a_series_whose_compression_blows_up_is_reported_and_the_study_goes_on(t
 def test_a_study_holds_the_time_step_and_max_overlap_fixed(tmp_path):
     """The per-step rate changes its physical meaning with the time-step fraction and with
     max_overlap (where the contact time is taken): one study, one of each."""
-    _tiny_study(tmp_path)
+    tiny_study(tmp_path)
     other = (tmp_path / "scene.toml").read_text().replace("max_overlap = 0.2", "max_overlap = 0.1")
     (tmp_path / "other.toml").write_text(other)
     text = STUDY + '\n[[series]]\nname = "em2"\nscene = "other.toml"\nphi_max = 0.72\n'
@@ -366,7 +328,7 @@ def test_two_studies_in_one_directory_are_refused(tmp_path):
     out.mkdir()
     held = _lock(out)
     with pytest.raises(StudyLocked, match="another dem study is running"):
-        run_study(load_study(_tiny_study(tmp_path)), out, workers=1, progress=False)
+        run_study(load_study(tiny_study(tmp_path)), out, workers=1, progress=False)
     held.close()
 
 
