@@ -227,10 +227,25 @@ def robustness_row(c, box_length_um, fit_options):
         else None,
         sheet_true=(c["facet_grey"] - c["droplet_grey"]) * c["facet_thickness_um"],
         warnings=";".join(w["code"] for w in r.warnings),
+        **_check_values(r),
         wall_time_s=time.perf_counter() - t,
         **{f"stage_{k}": v for k, v in r.wall_time_s.items()},
     )
     return row
+
+
+def _check_values(r):
+    """The numbers behind the warnings, so that thresholds can be judged on the table."""
+    facet = r.calibration.get("facet")
+    psf_fit = r.calibration.get("psf_fit") or {}
+    split = r.checks.get("orientation_split") or {}
+    return dict(
+        psf_reduced_chi2=psf_fit.get("reduced_chi2"),
+        facet_log_ratio_spread=facet.get("log_ratio_spread") if isinstance(facet, dict) else None,
+        contact_residual_ratio=r.checks.get("contact_residual_ratio"),
+        orientation_split_sigmas=split.get("sigmas"),
+        orientation_split_difference=split.get("difference"),
+    )
 
 
 def robustness_summary(rows, min_contacts=300, b_tol=0.03, a_tol=0.10):
@@ -281,6 +296,11 @@ ROBUSTNESS_COLUMNS = [
     "sheet_true",
     "sheet_estimate",
     "warnings",
+    "psf_reduced_chi2",
+    "facet_log_ratio_spread",
+    "contact_residual_ratio",
+    "orientation_split_sigmas",
+    "orientation_split_difference",
     "wall_time_s",
     "render_s",
     "error",

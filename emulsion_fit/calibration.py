@@ -332,8 +332,10 @@ def _fit_edges(
     voxels_per_droplet,
     min_voxels_per_droplet,
     seed,
+    max_trim_rounds=2,
 ):
-    """One joint fit on the single-droplet edge voxels selected with the PSF ``sig0``."""
+    """One joint fit on the single-droplet edge voxels selected with the PSF ``sig0``; surface
+    patches the model does not explain are left out and the fit repeated (``max_trim_rounds``)."""
     where = stack.path or "<memory>"
     nd = len(r0)
     # a margin: the voxels must cover the edge of the true PSF, not only of the guess
@@ -380,26 +382,31 @@ def _fit_edges(
         flat, local, np.zeros(len(flat)), params, s2, vox, 0.0, 1.0, ny, nx, own, np.empty((0, 8))
     )
     other = np.clip(total - own, 0.0, None)
-    x, chi2_each, cov_global = _levenberg_marquardt(stack, flat, local, other, len(used), x, y, w)
-    # droplets the sphere model does not explain (merged detections, missed neighbours) would
-    # bend the PSF to fit them: leave out those far above the median misfit, refit once
-    bad = chi2_each > 4 * np.median(chi2_each)
-    if bad.any() and (~bad).sum() >= 3:
-        keep = ~bad[local]
-        good = np.flatnonzero(~bad)
+    # parts of surfaces the sphere model does not explain (a neighbour the detection missed,
+    # a split or merged detection, the rounded rim of a deformed droplet) would bend the PSF to
+    # fit them: leave out the surface patches far above the typical misfit, refit
+    patch = _surface_patches(stack, flat, local, x[: 4 * len(used)].reshape(-1, 4))
+    for _trim in range(max_trim_rounds + 1):
+        x, r, cov_global = _levenberg_marquardt(stack, flat, local, other, len(used), x, y, w)
+        if _trim == max_trim_rounds:
+            break
+        bad_voxel = _misfit_patches(patch, r * r)
+        per = np.bincount(local[~bad_voxel], minlength=len(used))
+        keep_drop = per >= min_voxels_per_droplet // 2
+        if not bad_voxel.any() and keep_drop.all():
+            break
+        if keep_drop.sum() < 3:
+            break
+        keep = ~bad_voxel & keep_drop[local]
         remap = -np.ones(len(used), np.int64)
-        remap[good] = np.arange(len(good))
+        remap[keep_drop] = np.arange(keep_drop.sum())
         flat, local, y, w = flat[keep], remap[local[keep]], y[keep], w[keep]
-        other = other[keep]
-        xg = np.concatenate([x[: 4 * len(used)].reshape(-1, 4)[good].ravel(), x[4 * len(used) :]])
-        used = used[good]
-        x, chi2_each, cov_global = _levenberg_marquardt(
-            stack, flat, local, other, len(used), xg, y, w
-        )
+        other, patch = other[keep], patch[keep]
+        x = np.concatenate([x[: 4 * len(used)].reshape(-1, 4)[keep_drop].ravel(), x[4 * len(used) :]])
+        used = used[keep_drop]
     nd = len(used)
     dof = max(len(flat) - len(x), 1)
-    per = np.bincount(local, minlength=nd)
-    chi2 = float(np.sum(chi2_each * per) / dof)
+    chi2 = float(r @ r / dof)
     se_log = np.sqrt(np.clip(np.diag(cov_global)[:2] * chi2, 0, None))
     p = x[: 4 * nd].reshape(nd, 4)
     sz, sxy, bg, contrast = np.exp(x[4 * nd]), np.exp(x[4 * nd + 1]), x[-2], x[-1]
@@ -418,13 +425,48 @@ def _fit_edges(
     )
 
 
+#: directions that divide each droplet's surface into patches for the misfit trimming (about
+#: 1/32 of the sphere each: small enough to isolate one neighbour's contact, large enough to
+#: hold tens of voxels)
+_PATCH_DIRECTIONS = 32
+
+
+def _surface_patches(stack, flat, local, params):
+    """Patch index of every edge voxel: its droplet and the nearest of a set of directions."""
+    m = _PATCH_DIRECTIONS
+    k = np.arange(m) + 0.5
+    polar = np.arccos(1 - 2 * k / m)
+    azimuth = np.pi * (1 + 5**0.5) * k
+    dirs = np.stack(
+        [np.cos(polar), np.sin(polar) * np.sin(azimuth), np.sin(polar) * np.cos(azimuth)], 1
+    )
+    vox = np.asarray(stack.voxel_size_um, float)
+    pos = (np.stack(np.unravel_index(flat, stack.shape), 1) + 0.5) * vox
+    d = pos - params[local, :3]
+    return local * m + np.argmax(d @ dirs.T, axis=1)
+
+
+def _misfit_patches(patch, chi2, min_voxels=10, factor=2.0, n_sigma=4.0):
+    """Voxels of the patches whose mean squared normalised residual is both ``factor`` times
+    the median patch's and ``n_sigma`` standard errors above it (a patch of n voxels that the
+    model explains has mean chi^2 = 1 +- sqrt(2 / n) in units of the median)."""
+    ids, inverse, n = np.unique(patch, return_inverse=True, return_counts=True)
+    mean = np.bincount(inverse, weights=chi2) / n
+    counted = n >= min_voxels
+    if counted.sum() < 10:
+        return np.zeros(len(patch), bool)
+    typical = np.median(mean[counted])
+    bad = counted & (mean > factor * typical) & (mean > typical * (1 + n_sigma * np.sqrt(2 / n)))
+    return bad[inverse]
+
+
 def _levenberg_marquardt(stack, flat, local, other, nd, x, y, w, max_iterations=40, tolerance=1e-7):
     """Weighted least squares of the edge model: per-droplet (z, y, x, R) blocks plus four
     global parameters (ln s_z, ln s_xy, bg, contrast), solved through the Schur complement of
     the block-diagonal droplet part (the normal matrix is block arrowhead).
 
-    Returns the parameters, each droplet's mean squared weighted residual, and the unscaled
-    covariance of (ln s_z, ln s_xy, bg, contrast).
+    Returns the parameters, the weighted residuals, and the unscaled covariance of
+    (ln s_z, ln s_xy, bg, contrast).
     """
     vox = np.asarray(stack.voxel_size_um, float)
     ny, nx = stack.shape[1], stack.shape[2]
@@ -492,9 +534,7 @@ def _levenberg_marquardt(stack, flat, local, other, nd, x, y, w, max_iterations=
             break
     D, B, G, gd, gg = normal_equations(r)
     _, schur = solve(D, B, G, gd, gg, 0.0)
-    per = np.bincount(local, minlength=nd)
-    chi2_each = np.bincount(local, weights=r * r, minlength=nd) / np.maximum(per, 1)
-    return x, chi2_each, np.linalg.inv(schur)
+    return x, r, np.linalg.inv(schur)
 
 
 #: trial scales of the facet areas for the shape fit of :func:`calibrate_facet_sheet`: a
