@@ -21,10 +21,24 @@ from scipy import ndimage
 from . import StackError
 
 
+#: point samples per axis of a cell that two spheres' surfaces cross (gap and rim of a contact)
+_PAIR_SAMPLES = 5
+
+
 @numba.njit(cache=True)
-def _union_signed_distance(sd, ramp, centres, radii, origin, h):
-    """sd[k] = min_i (|x_k - c_i| - R_i) near the surfaces; ramp = sum_a |n_a| h_a there."""
-    nz, ny, nx = sd.shape
+def _union_occupancy(occ, owner, centres, radii, origin, h):
+    """Partial-volume occupancy of the union of spheres.
+
+    A cell crossed by one surface gets v = 1/2 - s / w (s the signed distance of its centre,
+    w = sum_a |n_a| h_a its width along the normal). A cell crossed by two surfaces (the gap
+    beside a contact, the rim of a contact) is point-sampled with both spheres: the larger of
+    the two partial volumes alone leaves a dark seam between nearly touching droplets that a
+    facet estimator reads as a bright facet (~0.03 um^2 per contact, measured against a
+    point-sampled renderer), and their sum double-counts the rim of a deep contact.
+    ``owner`` holds the sphere of a cell's first partial volume (-1: none).
+    """
+    nz, ny, nx = occ.shape
+    m = _PAIR_SAMPLES
     for i in range(radii.shape[0]):
         R = radii[i]
         lo = np.empty(3, np.int64)
@@ -40,17 +54,43 @@ def _union_signed_distance(sd, ramp, centres, radii, origin, h):
             for iy in range(lo[1], hi[1]):
                 dy = origin[1] + (iy + 0.5) * h[1] - centres[i, 1]
                 for ix in range(lo[2], hi[2]):
+                    if occ[iz, iy, ix] >= 1.0:
+                        continue
                     dx = origin[2] + (ix + 0.5) * h[2] - centres[i, 2]
                     r = np.sqrt(dz * dz + dy * dy + dx * dx)
-                    s = r - R
-                    if s < sd[iz, iy, ix]:
-                        sd[iz, iy, ix] = s
-                        if r > 1e-12:
-                            ramp[iz, iy, ix] = (
-                                abs(dz) * h[0] + abs(dy) * h[1] + abs(dx) * h[2]
-                            ) / r
-                        else:
-                            ramp[iz, iy, ix] = h[0]
+                    if r > 1e-12:
+                        ramp = (abs(dz) * h[0] + abs(dy) * h[1] + abs(dx) * h[2]) / r
+                    else:
+                        ramp = h[0]
+                    v = 0.5 - (r - R) / ramp
+                    if v <= 0.0:
+                        continue
+                    if v >= 1.0:
+                        occ[iz, iy, ix] = 1.0
+                        continue
+                    j = owner[iz, iy, ix]
+                    if j < 0:
+                        occ[iz, iy, ix] = v
+                        owner[iz, iy, ix] = i
+                        continue
+                    # two surfaces cross this cell: the union by point samples
+                    inside = 0
+                    for kz in range(m):
+                        pz = dz + ((kz + 0.5) / m - 0.5) * h[0]
+                        qz = pz + centres[i, 0] - centres[j, 0]
+                        for ky in range(m):
+                            py = dy + ((ky + 0.5) / m - 0.5) * h[1]
+                            qy = py + centres[i, 1] - centres[j, 1]
+                            for kx in range(m):
+                                px = dx + ((kx + 0.5) / m - 0.5) * h[2]
+                                qx = px + centres[i, 2] - centres[j, 2]
+                                if (
+                                    pz * pz + py * py + px * px <= R * R
+                                    or qz * qz + qy * qy + qx * qx <= radii[j] * radii[j]
+                                ):
+                                    inside += 1
+                    # a third surface in the same cell (rare): keep the larger estimate
+                    occ[iz, iy, ix] = max(occ[iz, iy, ix], inside / (m * m * m))
 
 
 @numba.njit(cache=True)
@@ -132,13 +172,12 @@ def sphere_occupancy(centres_um, radii_um, shape, voxel_size_um, supersample=1, 
     """
     h = np.asarray(voxel_size_um, float) / int(supersample)
     origin = np.zeros(3) if origin_um is None else np.asarray(origin_um, float)
-    sd = np.full(shape, np.inf, np.float32)
-    ramp = np.ones(shape, np.float32)
+    occ = np.zeros(shape, np.float32)
     c = np.ascontiguousarray(centres_um, float).reshape(-1, 3)
     r = np.ascontiguousarray(radii_um, float).reshape(-1)
     if r.size:
-        _union_signed_distance(sd, ramp, c, r, origin, h)
-    return np.clip(0.5 - sd / ramp, 0.0, 1.0).astype(np.float32)
+        _union_occupancy(occ, np.full(shape, -1, np.int32), c, r, origin, h)
+    return occ
 
 
 def facet_weight(

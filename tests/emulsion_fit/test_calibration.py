@@ -120,7 +120,7 @@ def test_psf_needs_droplets():
         )
 
 
-def _pair(normal, profile, xi_um=0.3, thickness_um=0.3, film=False):
+def _pair(normal, profile, xi_um=0.3, thickness_um=0.3, film=False, facet_grey=205.0):
     """Two truncated spheres (R = 3.4 um, half overlap ``xi_um``) touching along ``normal``,
     rendered by the phantom without noise; returns the stack, our-convention centres, radii
     and the truth."""
@@ -140,10 +140,21 @@ def _pair(normal, profile, xi_um=0.3, thickness_um=0.3, film=False):
         facet_profile=profile,
         facet_thickness_um=thickness_um,
         film=film,
+        facet_grey=facet_grey,
         area_scatter=0.0,
         noise=False,
     )
     return stack, truth["centres_um"] + 0.5 * vox, truth["radii_um"], truth
+
+
+def _facet_area(normal, profile, matched, xi_um=0.3):
+    """The facet's own share of A_mea on a rendered pair: the area measured with the facet
+    minus that of the same pair without it (the droplets' few-nm rendering differences
+    between the two generators, which the pipeline's radius fit absorbs, cancel), and the
+    truth."""
+    stack, c, r, truth = _pair(normal, profile, xi_um=xi_um)
+    bare, *_ = _pair(normal, profile, xi_um=xi_um, facet_grey=95.0)
+    return _area(stack, c, r, matched) - _area(bare, c, r, matched), truth
 
 
 def _area(stack, c, r, matched):
@@ -168,40 +179,49 @@ GAUSS_FWHM_INTEGRAL = 1.0644670194312262
 TILTS = [(1, 0, 0), (0, 0, 1), (1, 0, 1)]
 
 
-@pytest.mark.parametrize(
-    "normal, tolerance", [((1, 0, 0), 0.05), ((0, 0, 1), 0.05), ((1, 0, 1), 0.12)]
-)
+@pytest.mark.parametrize("normal", TILTS)
 @pytest.mark.parametrize("profile, fraction", [("uniform", 1.0), ("graded", 0.5)])
-def test_integral_estimator_closed_forms(normal, tolerance, profile, fraction):
+def test_integral_estimator_closed_forms(normal, profile, fraction):
     """The excess-brightness integral over the cylinder divided by the sheet brightness is the
     facet's brightness-weighted area: A_true for a uniform disc, A_true / (p + 1) for the
     graded profile (1 - rho^2 / rho_f^2)^p, at any tilt (the blur conserves the integral).
-    Measured: within 1-4 % along the axes; at 45 degrees +5 % (uniform) and +10 % (graded),
-    the droplet surfaces that cross the cylinder (nm of mismatch between the phantom's point
-    sampling and our partial volumes) adding to the integral."""
-    stack, c, r, truth = _pair(normal, profile)
-    area = _area(stack, c, r, matched=False)
-    assert area == pytest.approx(fraction * truth["area_true_um2"][0], rel=tolerance)
+    Measured: 0.95-1.00 of it along the axes and at 45 degrees, xi 0.15-0.4 um."""
+    area, truth = _facet_area(normal, profile, matched=False)
+    assert area == pytest.approx(fraction * truth["area_true_um2"][0], rel=0.06)
 
 
 @pytest.mark.parametrize("normal", TILTS)
 def test_matched_filter_on_its_own_model(normal):
-    """Where its model holds (a uniform disc) the matched filter is within 5 % at any tilt."""
-    stack, c, r, truth = _pair(normal, "uniform")
-    assert _area(stack, c, r, matched=True) == pytest.approx(truth["area_true_um2"][0], rel=0.05)
+    """Where its model holds (a uniform disc) the matched filter is within 5 % at any tilt
+    (measured 0.95-1.01, xi 0.15-0.4 um)."""
+    area, truth = _facet_area(normal, "uniform", matched=True)
+    assert area == pytest.approx(truth["area_true_um2"][0], rel=0.05)
 
 
 def test_matched_filter_off_its_model():
-    """On graded facets the disc template is wrong and the matched filter reads low: 0.85-0.91
-    of the brightness-weighted area (measured, xi 0.15-0.4 um, normals along z and x), while
-    the model-light integral reads 0.98-1.13. Both bounds are asserted so that a change of
-    either estimator shows here."""
+    """On graded facets the disc template is wrong and the matched filter reads low: 0.85-0.98
+    of the brightness-weighted area (measured, xi 0.15-0.4 um, normals along z and x; the
+    larger the facet, the lower), while the model-light integral reads 0.95-0.98. Both bounds
+    are asserted so that a change of either estimator shows here."""
     for normal in ((1, 0, 0), (0, 0, 1)):
         for xi in (0.15, 0.4):
-            stack, c, r, truth = _pair(normal, "graded", xi_um=xi)
+            matched, truth = _facet_area(normal, "graded", matched=True, xi_um=xi)
+            integral, _ = _facet_area(normal, "graded", matched=False, xi_um=xi)
             weighted = 0.5 * truth["area_true_um2"][0]
-            assert 0.8 < _area(stack, c, r, matched=True) / weighted < 0.95
-            assert 0.95 < _area(stack, c, r, matched=False) / weighted < 1.16
+            assert 0.8 < matched / weighted < 0.99
+            assert 0.93 < integral / weighted < 1.05
+
+
+@pytest.mark.parametrize("normal", TILTS)
+def test_droplet_model_alone_reads_no_facet(normal):
+    """A pair without a facet, measured with the true droplets, reads |A_mea| < 0.05 um^2
+    (measured -0.04 to +0.04: our partial volumes and the phantom's point samples differ by
+    ~1 nm on the free surfaces crossing the cylinder). Before the union occupancy sampled the
+    cells two surfaces cross, a dark seam between the droplets read +0.02 to +0.06 um^2."""
+    for xi in (0.15, 0.3):
+        stack, c, r, _ = _pair(normal, "uniform", xi_um=xi, facet_grey=95.0)
+        for matched in (False, True):
+            assert abs(_area(stack, c, r, matched)) < 0.05
 
 
 def _pairs_stack(film=False, seed=3):
