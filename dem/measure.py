@@ -86,8 +86,10 @@ def contact_network(
     start, index, _ = build_half_list(position, radius, float(box_length), 0.0)
     i = np.repeat(np.arange(len(radius)), np.diff(start))
     j = index
-    branch = position[i] - position[j]
-    branch -= box_length * np.rint(branch / box_length)
+    # the box shift is taken off the coordinate near L, exactly, as in the force kernel
+    # (forces._branch): (x_i - x_j) + shift would lose eps L to rounding
+    shift = -box_length * np.rint((position[i] - position[j]) / box_length)
+    branch = (position[i] + np.minimum(shift, 0.0)) - (position[j] - np.maximum(shift, 0.0))
     distance = np.linalg.norm(branch, axis=1)
     overlap = 0.5 * (radius[i] + radius[j] - distance)
     keep = overlap > 0.0

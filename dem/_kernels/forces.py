@@ -161,6 +161,18 @@ def _zero_rows(buf, lo, hi):
 
 
 @njit(cache=True, error_model="numpy", fastmath=FAST)
+def _branch(x_i, x_j, shift):
+    """x_i - x_j + shift, with the box shift (0 or +-L) taken off the coordinate near L.
+
+    That coordinate lies within a factor 2 of L, so subtracting L is exact (Sterbenz), and
+    the difference of the two small numbers that remain is good to eps |x_i - x_j|. Formed
+    as (x_i - x_j) + shift it would lose eps L: in a box of 10^3 diameters, 4e-13 R,
+    4e-4 of an overlap of 1e-9 R.
+    """
+    return (x_i + min(shift, 0.0)) - (x_j - max(shift, 0.0))
+
+
+@njit(cache=True, error_model="numpy", fastmath=FAST)
 def _stage_normal(block, slot, position, radius, shifts, i, ri, j, code, pair_i, pair_j):
     """Write the branch vector x_i - x_j (through the periodic image the neighbour list
     recorded) and both radii (R_i = ``ri``) of pair (i, j) into block column ``slot``;
@@ -170,9 +182,9 @@ def _stage_normal(block, slot, position, radius, shifts, i, ri, j, code, pair_i,
     the result: a third of the entries are not in contact, in no predictable pattern, and a
     branch on it would be mispredicted as often.
     """
-    dx = position[i, 0] - position[j, 0] + shifts[code, 0]
-    dy = position[i, 1] - position[j, 1] + shifts[code, 1]
-    dz = position[i, 2] - position[j, 2] + shifts[code, 2]
+    dx = _branch(position[i, 0], position[j, 0], shifts[code, 0])
+    dy = _branch(position[i, 1], position[j, 1], shifts[code, 1])
+    dz = _branch(position[i, 2], position[j, 2], shifts[code, 2])
     rj = radius[j]
     block[DX, slot] = dx
     block[DY, slot] = dy

@@ -44,7 +44,11 @@ def build_half_list(position, radius, box_length, skin, sort_rows=True, parts=1)
     n = position.shape[0]
     r_max = radius.max()
     reach = 2.0 * r_max + skin
-    n_cells = int(box_length / reach)
+    # Cells at least `reach` wide make the 27-cell stencil complete; wider ones only add
+    # candidates. At most ~8 N cells: a dense packing has ~0.6 N and is unaffected, while a
+    # few particles in a box of 10^3 diameters would otherwise allocate (L / reach)^3 = 7e8
+    # cells (5 GB, 25 s for one pair).
+    n_cells = min(int(box_length / reach), max(3, int((8.0 * n) ** (1.0 / 3.0))))
     if n_cells < 3:
         # too few cells for a 27-cell stencil without double counting
         return _all_pairs(position, radius, box_length, skin)
