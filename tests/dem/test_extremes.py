@@ -9,13 +9,14 @@ laws and dimensional analysis.
 
 import math
 from decimal import Decimal, localcontext
+from functools import lru_cache
 
 import numpy as np
 import pytest
 
 from dem import laws, measure
 
-from .builders import GLASS, R_GRAIN, engine_for, paper_emulsion_law
+from .builders import GLASS, R_GRAIN, RHO_GRAIN, engine_for, overlapping_packing, paper_emulsion_law
 
 EPS = np.finfo(float).eps
 
@@ -153,3 +154,218 @@ def test_pressure_follows_the_law_power_down_to_phi_minus_phi_c_of_1e_minus_9(
     assert fit.threshold == pytest.approx(PHI_FCC, abs=1e-12)
     assert fit.exponent == pytest.approx(law.exponent, abs=2e-5)
     assert fit.exponent_interval[0] <= law.exponent <= fit.exponent_interval[1]
+
+
+# --- time step at the stability limit --------------------------------------------------------
+
+
+def _cross_matrices(normal):
+    """(M, 3, 3) matrices [n]x with [n]x theta = n x theta."""
+    zero = np.zeros(len(normal))
+    nx, ny, nz = normal.T
+    return np.stack(
+        [
+            np.stack([zero, -nz, ny], -1),
+            np.stack([nz, zero, -nx], -1),
+            np.stack([-ny, nx, zero], -1),
+        ],
+        1,
+    )
+
+
+def dynamical_matrix_top_mode(position, radius, box, law, density, rotations):
+    """Largest omega^2 (1/s^2) of the packing's linearised dynamics and its mode.
+
+    The stiffness matrix is assembled pair by pair, independently of the engine: per
+    contact k_n n n + (-F_n / d)(1 - n n) between the centres (k_n = dF_n/d(delta)), and,
+    with ``rotations``, the Mindlin spring k_t (1 - n n) on the slip
+    u = x_i - x_j + a_i n x theta_i + a_j n x theta_j, a = R - xi (springs start at zero,
+    mu = inf: no cap). Masses m = 4/3 pi R^3 rho and moments of inertia 2/5 m R^2.
+
+    Returns ``(omega2, velocity (N, 3), angular_velocity (N, 3) or None)``: the mode as
+    physical velocities, scaled so that the largest translational component is 1 m/s.
+    """
+    net = measure.contact_network(position, radius, box, law)
+    n, dof = len(radius), 6 if rotations else 3
+    stiffness = np.zeros((dof * n, dof * n))
+    normal = net.normal
+    distance = np.linalg.norm(net.branch, axis=1)
+    nn = normal[:, :, None] * normal[:, None, :]
+    k_n = law.normal_stiffness(net.overlap, net.r_eff)
+    pair = k_n[:, None, None] * nn - (net.normal_force / distance)[:, None, None] * (np.eye(3) - nn)
+    cross = _cross_matrices(normal)
+    k_t = law.tangential_stiffness(net.overlap, net.r_eff) if rotations else None
+    for c, (i, j) in enumerate(zip(net.i, net.j)):
+        ti, tj = slice(dof * i, dof * i + 3), slice(dof * j, dof * j + 3)
+        stiffness[ti, ti] += pair[c]
+        stiffness[tj, tj] += pair[c]
+        stiffness[ti, tj] -= pair[c]
+        stiffness[tj, ti] -= pair[c]
+        if rotations:
+            slip = np.zeros((3, dof * n))
+            slip[:, ti], slip[:, tj] = np.eye(3), -np.eye(3)
+            slip[:, dof * i + 3 : dof * i + 6] = (radius[i] - net.overlap[c]) * cross[c]
+            slip[:, dof * j + 3 : dof * j + 6] = (radius[j] - net.overlap[c]) * cross[c]
+            stiffness += k_t[c] * slip.T @ (np.eye(3) - nn[c]) @ slip
+    mass = density * 4 / 3 * math.pi * radius**3
+    inertia = 2 / 5 * mass * radius**2
+    per_dof = np.column_stack([mass] * 3 + ([inertia] * 3 if rotations else [])).ravel()
+    scale = 1 / np.sqrt(per_dof)
+    omega2, modes = np.linalg.eigh(stiffness * scale[:, None] * scale[None, :])
+    mode = (modes[:, -1] * scale).reshape(n, dof)
+    mode /= np.abs(mode[:, :3]).max()
+    return omega2[-1], mode[:, :3].copy(), (mode[:, 3:].copy() if rotations else None)
+
+
+@lru_cache(maxsize=None)
+def relaxed_packing(n=64, seed=3):
+    """A frictionless Hertz packing at phi = 0.66 (Z = 6.8, max xi / R = 0.025) minimised
+    by FIRE to an unbalanced force ratio below 1e-10: positions (m), radii (m), box (m)."""
+    from dem.minimise import fire
+
+    x, r, box = overlapping_packing(n, 0.66, seed)
+    e = engine_for(x, r, box, laws.hertz_mindlin(friction=0.0, **GLASS))
+    assert fire(e, tolerance=1e-10, max_steps=100_000).converged
+    return e.state.position.copy(), e.state.radius.copy(), e.state.box_length
+
+
+def _total_kinetic_energy(state):
+    return measure.kinetic_energy(state.mass, state.velocity, state.inertia, state.angular_velocity)
+
+
+def _mode_kinetic_energy_growth(engine, velocity, spin, steps=400):
+    """Largest kinetic energy over ``steps`` undamped steps after setting the velocities
+    (m/s, rad/s) of one mode, over its initial value."""
+    engine.state.velocity[:] = velocity
+    if spin is not None:
+        engine.state.angular_velocity[:] = spin
+    start, largest = _total_kinetic_energy(engine.state), 0.0
+    for _ in range(steps // 10):
+        engine.advance(10)
+        largest = max(largest, _total_kinetic_energy(engine.state) / start)
+    return largest
+
+
+@pytest.mark.parametrize("frictional", [False, True], ids=["frictionless", "mu=inf rotations"])
+def test_stability_limit_of_a_dense_packing_is_that_of_its_fastest_mode(frictional):
+    """64 spheres (Hertz, phi = 0.66, Z = 6.8) minimised, then given a velocity of 1e-9
+    R omega along the fastest mode of the dynamical matrix (with rotations and Mindlin
+    springs for mu = inf, whose top mode is 97 % rotational). Velocity Verlet conserves
+    v^2 + omega^2 (1 - omega^2 dt^2 / 4) x^2 in a mode, so the mode's kinetic energy never
+    exceeds its start for dt < 2 / omega and grows without bound beyond.
+
+    Measured: 2 / omega = 1.57 contact times frictionless and 1.47 with rotations (t_c at
+    the scene default max_overlap = 0.1; the validator allows at most 0.408). At 0.99 of it
+    the kinetic energy stays at or below 0.9989 of its start over 400 steps; at 1.01 it
+    grows 3.7e22 (frictionless) and 4.2e37 (rotations) times.
+    """
+    law = laws.hertz_mindlin(friction=math.inf if frictional else 0.0, **GLASS)
+    x, r, box = relaxed_packing()
+    omega2, velocity, spin = dynamical_matrix_top_mode(x, r, box, law, RHO_GRAIN, frictional)
+    limit = 2 / math.sqrt(omega2)
+    amplitude = 1e-9 * R_GRAIN * math.sqrt(omega2)
+    growth = {}
+    for fraction in (0.99, 1.01):
+        e = engine_for(x, r, box, law)
+        contact_time = law.contact_time(e.state.mass, e.state.radius, 0.1)
+        e.time_step = fraction * limit
+        growth[fraction] = _mode_kinetic_energy_growth(
+            e, amplitude * velocity, None if spin is None else amplitude * spin
+        )
+    assert growth[0.99] <= 1 + 1e-6 and growth[1.01] > 1e10, growth
+    assert limit / contact_time > 2 * laws.STABILITY_LIMIT_FRACTION
+
+
+def test_rotational_stability_limit_of_a_frictional_chain_is_sqrt_of_inertia_over_k_t_a2():
+    """Eight Hertz-Mindlin spheres (mu = inf) in a periodic chain at xi = 0.005 R, all
+    spinning alike: each contact slips by 2 a theta (a = R - xi), so the mode is exactly
+    harmonic with omega^2 = 4 k_t a^2 / I, k_t = 4G/(2-nu) sqrt(R xi) per unit relative
+    slip and I = 2/5 m R^2 (and no translation moves). Verlet's limit is then
+    dt = 2 / omega = sqrt(I / (k_t a^2)) = sqrt(1.4) (R/a) t_c, t_c = sqrt(m / (3.5 k_t))
+    the contact time the engine takes for frictional scenes.
+
+    Measured: the spin energy stays at or below 0.99968 of its start at 0.995 of the
+    closed-form limit over 400 steps, and grows 2.8e48 times at 1.005.
+    """
+    law = laws.hertz_mindlin(friction=math.inf, **GLASS)
+    n, r = 8, R_GRAIN
+    overlap = 0.005 * r
+    spacing = 2 * r - 2 * overlap
+    box = n * spacing
+    x = np.full((n, 3), box / 2)
+    x[:, 0] = (np.arange(n) + 0.5) * spacing
+    mass = RHO_GRAIN * 4 / 3 * math.pi * r**3
+    k_t = 4 * GLASS["shear_modulus"] / (2 - GLASS["poisson_ratio"]) * math.sqrt(r * overlap)
+    limit = math.sqrt(2 / 5 * mass * r**2 / (k_t * (r - overlap) ** 2))
+    spin = np.zeros((n, 3))
+    spin[:, 2] = 1e-9 * r * (2 / limit) / r  # a rim speed of 1e-9 R omega
+    growth = {}
+    for fraction in (0.995, 1.005):
+        e = engine_for(x, np.full(n, r), box, law)
+        assert limit / law.contact_time(e.state.mass, e.state.radius, overlap / r) == (
+            pytest.approx(math.sqrt(1.4) * r / (r - overlap), rel=1e-12)
+        )
+        e.time_step = fraction * limit
+        growth[fraction] = _mode_kinetic_energy_growth(e, np.zeros((n, 3)), spin)
+    assert growth[0.995] <= 1 + 1e-9 and growth[1.005] > 1e10, growth
+
+
+def relaxation_run(state, time_step=None, **scene):
+    """A :class:`~dem.protocol.Run` of the bead scene of ``scene_text(**scene)`` that starts
+    its constant-volume relaxation from ``state``, optionally at another ``time_step`` (s)
+    than the scene's: the validator refuses fractions beyond 0.408 contact times, so a
+    step beyond the true limit can only be imposed here."""
+    import dataclasses
+
+    from dem import parse_scene
+    from dem.protocol import Run
+
+    from .builders import scene_text
+
+    state.stage, state.stage_step = "relax", 0
+    run = Run(parse_scene(scene_text("hertz_mindlin", count=state.n_particles, **scene)), state)
+    if time_step is not None:
+        run.timing = dataclasses.replace(run.timing, time_step_s=time_step)
+        run.engine.time_step = time_step
+    return run
+
+
+@pytest.mark.parametrize("frictional", [False, True], ids=["frictionless", "mu=inf rotations"])
+def test_a_run_beyond_the_stability_limit_is_stopped_with_a_diagnosis(frictional):
+    """The packing and mode of the test above, relaxed by the protocol (no damping, a
+    sample and check every 20 steps): at 0.99 of the limit the run ends at its budget of
+    400 steps; at 1.01 the check stops it at step 60 and keeps the state of step 40.
+    Measured diagnoses: the mechanical energy grew by 17 % (frictionless), the overlap
+    reached xi / R = 0.9 against max_overlap = 0.1 (rotations).
+    """
+    from dem.engine import at_rest
+    from dem.protocol import BlowUp
+
+    law = laws.hertz_mindlin(friction=math.inf if frictional else 0.0, **GLASS)
+    x, r, box = relaxed_packing()
+    omega2, velocity, spin = dynamical_matrix_top_mode(x, r, box, law, RHO_GRAIN, frictional)
+    limit = 2 / math.sqrt(omega2)
+    amplitude = 1e-9 * R_GRAIN * math.sqrt(omega2)
+
+    def run_at(fraction):
+        state = at_rest(x, r, RHO_GRAIN, box, frictional)
+        state.velocity[:] = amplitude * velocity
+        if frictional:
+            state.angular_velocity[:] = amplitude * spin
+        return relaxation_run(
+            state,
+            fraction * limit,
+            friction=math.inf if frictional else 0.0,
+            max_overlap=0.1,
+            damping=0.0,
+            sample=20,
+            max_steps=400,
+            window=10**6,
+        )
+
+    assert run_at(0.99).execute(progress=False) == "budget_exhausted"
+    run = run_at(1.01)
+    with pytest.raises(BlowUp, match="unstable|exceeds \\[integrator\\] max_overlap") as err:
+        run.execute(progress=False)
+    assert run.status == "blow-up" and "kept the last good state" in run.diagnosis
+    assert err.value.last_good[0].step < 400
