@@ -13,6 +13,7 @@ from __future__ import annotations
 import dataclasses
 import datetime as _dt
 import json
+import math
 import os
 from pathlib import Path
 
@@ -175,7 +176,14 @@ def resume(path, threads=None, scene=None) -> Run:
             stage=str(g.attrs["stage"]),
             stage_step=int(g.attrs["stage_step"]),
         )
-        series = {k: f["timeseries"][k][...].tolist() for k in TIMESERIES_UNITS}
+        stored = f["timeseries"]
+        length = stored["step"].shape[0]
+        # a column added since the file was written (tangential_spring_energy_J) reads as
+        # nan: unknown, never a number the checks would mistake for a measurement
+        series = {
+            k: stored[k][...].tolist() if k in stored else [math.nan] * length
+            for k in TIMESERIES_UNITS
+        }
         keep = [i for i, st in enumerate(series["step"]) if st <= state.step]
         series = {k: [v[i] for i in keep] for k, v in series.items()}
         run = Run(

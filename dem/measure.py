@@ -167,6 +167,20 @@ def elastic_energy(network: ContactNetwork, law: ContactLaw) -> float:
     return float(np.sum(law.elastic_energy(network.overlap, network.r_eff)))
 
 
+def tangential_spring_energy(network: ContactNetwork, law: ContactLaw) -> float:
+    """Energy stored in the tangential springs (J): sum of |F_t|^2 / (2 k_t).
+
+    The springs hold forces (N); k_t = dF_t/du (N/m) is the law's stiffness per unit
+    relative slip u at the contact's current overlap
+    (:meth:`~dem.laws.ContactLaw.tangential_stiffness`). 0 for frictionless laws.
+    """
+    if not law.frictional or network.n_contacts == 0:
+        return 0.0
+    stiffness = law.tangential_stiffness(network.overlap, network.r_eff)
+    squared = np.einsum("ij,ij->i", network.tangential_force, network.tangential_force)
+    return float(np.sum(squared / (2.0 * stiffness)))
+
+
 def unbalanced_force_ratio(net_force, network: ContactNetwork) -> float:
     """Mean |net force| on non-floaters over the mean contact force (YADE's criterion).
 

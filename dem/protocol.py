@@ -40,6 +40,7 @@ TIMESERIES_UNITS = {
     "n_contacts": "1",
     "kinetic_energy_J": "J",
     "elastic_energy_J": "J",
+    "tangential_spring_energy_J": "J",
     "max_overlap_fraction": "xi / min(R_i, R_j)",
     "unbalanced_force_ratio": "1",
     "unbalanced_torque_ratio": "1 (mean |net torque| / (mean contact force x mean radius))",
@@ -206,6 +207,17 @@ def relaxation_verdict(
     return None, drift
 
 
+def _mechanical_energy(row) -> float:
+    """Kinetic (translation and rotation) plus normal and tangential spring energy (J) of a
+    time-series row. The spring energy of a row resumed from a file written before it was
+    recorded is nan, and the comparison that reads it is skipped (nan > x is False)."""
+    return (
+        row["kinetic_energy_J"]
+        + row["elastic_energy_J"]
+        + row.get("tangential_spring_energy_J", 0.0)
+    )
+
+
 def rotational_energy_change(rotational, elastic) -> float:
     """Range of the rotational kinetic energy over a window, over the mean elastic energy
     (J / J); 0 for an empty window or a packing without elastic energy."""
@@ -295,6 +307,7 @@ class Run:
                 s.mass, s.velocity, s.inertia, s.angular_velocity
             ),
             "elastic_energy_J": measure.elastic_energy(net, self.law),
+            "tangential_spring_energy_J": measure.tangential_spring_energy(net, self.law),
             "max_overlap_fraction": float(
                 np.max(net.overlap / np.minimum(s.radius[net.i], s.radius[net.j]))
             )
@@ -325,9 +338,11 @@ class Run:
                 f"[integrator] max_overlap = {bound:g}, the overlap the time step was made safe for"
             )
         if previous is not None and s.stage == "relax" and previous["stage"] == 1:
-            # at constant volume with damping >= 0 the mechanical energy cannot grow
-            e0 = previous["kinetic_energy_J"] + previous["elastic_energy_J"]
-            e1 = row["kinetic_energy_J"] + row["elastic_energy_J"]
+            # at constant volume with damping >= 0 the mechanical energy cannot grow; the
+            # tangential springs hold part of it, which a frictional relaxation releases
+            # into motion (springs at 0.45 F_n, a fifth of the normal energy, were called
+            # a blow-up when they were left out)
+            e0, e1 = _mechanical_energy(previous), _mechanical_energy(row)
             floor = (
                 1e-9
                 * s.n_particles

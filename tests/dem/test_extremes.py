@@ -334,9 +334,9 @@ def relaxation_run(state, time_step=None, **scene):
 def test_a_run_beyond_the_stability_limit_is_stopped_with_a_diagnosis(frictional):
     """The packing and mode of the test above, relaxed by the protocol (no damping, a
     sample and check every 20 steps): at 0.99 of the limit the run ends at its budget of
-    400 steps; at 1.01 the check stops it at step 60 and keeps the state of step 40.
-    Measured diagnoses: the mechanical energy grew by 17 % (frictionless), the overlap
-    reached xi / R = 0.9 against max_overlap = 0.1 (rotations).
+    400 steps; at 1.01 the check stops it and keeps the state of the sample before.
+    Measured diagnoses: the mechanical energy grew by 15 % at step 80 (frictionless), the
+    overlap reached xi / R = 0.86 against max_overlap = 0.1 at step 60 (rotations).
     """
     from dem.engine import at_rest
     from dem.protocol import BlowUp
@@ -369,3 +369,116 @@ def test_a_run_beyond_the_stability_limit_is_stopped_with_a_diagnosis(frictional
         run.execute(progress=False)
     assert run.status == "blow-up" and "kept the last good state" in run.diagnosis
     assert err.value.last_good[0].step < 400
+
+
+# --- the blow-up check of frictional relaxations ---------------------------------------------
+
+
+def loaded_springs(friction, load, seed=1):
+    """The minimised packing at rest, each contact holding a tangential spring of
+    ``load * min(mu, 1) * F_n`` in a random tangent direction: the state a frictional
+    packing is left in after its contacts were sheared. Returns a :class:`State`."""
+    from dem.engine import at_rest
+
+    x, r, box = relaxed_packing()
+    net = measure.contact_network(x, r, box, laws.hertz_mindlin(friction=friction, **GLASS))
+    direction = np.random.default_rng(seed).normal(size=(net.n_contacts, 3))
+    direction -= np.sum(direction * net.normal, axis=1)[:, None] * net.normal
+    direction /= np.linalg.norm(direction, axis=1)[:, None]
+    state = at_rest(x, r, RHO_GRAIN, box, True)
+    state.spring_pairs = np.stack([net.i, net.j], axis=1)
+    state.spring = load * min(friction, 1.0) * net.normal_force[:, None] * direction
+    return state
+
+
+def _spring_energy_over_normal_energy(load, friction):
+    """|F_t|^2 / (2 k_t) over the Hertz energy (4/5) F_n xi, the same for every contact at
+    |F_t| = f F_n: f^2 K / (1.6 k_t'), K = (2/3) 4G/(1-nu), k_t' = 4G/(2-nu)."""
+    g, nu = GLASS["shear_modulus"], GLASS["poisson_ratio"]
+    f = load * min(friction, 1.0)
+    return f * f * (2 / 3 * 4 * g / (1 - nu)) / (1.6 * 4 * g / (2 - nu))
+
+
+@pytest.mark.parametrize("friction, load", [(0.5, 0.9), (math.inf, 0.5)])
+def test_a_stable_frictional_relaxation_releasing_its_springs_is_no_blow_up(friction, load):
+    """The packing at rest with loaded springs, relaxed at 0.1 contact times with damping
+    0.1 / t_c, checked every 20 steps for 3000 steps. The springs hold 0.19 (mu = 0.5,
+    |F_t| = 0.45 F_n) and 0.23 (mu = inf, |F_t| = 0.5 F_n) of the normal elastic energy
+    (closed form, matched by the run's first sample to 1e-12) and release it into spins
+    and motion.
+
+    Measured: the mechanical energy with the springs' share never grows from one sample
+    to the next (largest ratio 0.99999 in both); kinetic plus normal energy alone, the
+    check's sum before, grows by 10.6 % and 12.5 % between two samples: a blow-up to it
+    (it stopped the mu = 0.5 run at step 20).
+    """
+    run = relaxation_run(
+        loaded_springs(friction, load),
+        friction=friction,
+        max_overlap=0.1,
+        damping=0.1,
+        sample=20,
+        max_steps=3000,
+        window=10**6,
+    )
+    assert run.execute(progress=False) == "budget_exhausted"
+    ts = {k: np.asarray(v) for k, v in run.timeseries.items()}
+    assert ts["tangential_spring_energy_J"][0] / ts["elastic_energy_J"][0] == pytest.approx(
+        _spring_energy_over_normal_energy(load, friction), rel=1e-12
+    )
+    without_springs = ts["kinetic_energy_J"] + ts["elastic_energy_J"]
+    total = without_springs + ts["tangential_spring_energy_J"]
+    assert np.max(total[1:] / total[:-1]) <= 1.0
+    assert np.max(without_springs[1:] / without_springs[:-1]) > 1.1  # the old sum misfires
+    assert total[-1] < 0.9 * total[0]  # the damping did dissipate
+
+
+def test_an_unstable_frictional_relaxation_trips_the_energy_check():
+    """The same loaded packing (mu = 0.5) at 1.5 times the rotational limit of its
+    dynamical matrix: measured, the mechanical energy, springs included, grew from
+    1.95e-4 J to 2.16e-4 J in the first 20 steps, and the run is stopped there."""
+    from dem.protocol import BlowUp
+
+    x, r, box = relaxed_packing()
+    law = laws.hertz_mindlin(friction=math.inf, **GLASS)
+    omega2, _, _ = dynamical_matrix_top_mode(x, r, box, law, RHO_GRAIN, rotations=True)
+    run = relaxation_run(
+        loaded_springs(0.5, 0.9),
+        1.5 * 2 / math.sqrt(omega2),
+        friction=0.5,
+        max_overlap=0.1,
+        damping=0.1,
+        sample=20,
+        max_steps=3000,
+        window=10**6,
+    )
+    with pytest.raises(BlowUp, match="mechanical energy grew .* the integration is unstable"):
+        run.execute(progress=False)
+    assert run.state.step == 0  # the last good state: the start
+
+
+def test_energy_that_moves_from_the_springs_into_motion_is_no_blow_up():
+    """The check's arithmetic on two rows: 0.3 J leaving the tangential springs for the
+    kinetic energy conserves the mechanical energy; 0.3 J appearing from nowhere is a
+    blow-up (kinetic plus normal energy alone, 2.3 J against 1.1 x 2 J, called both so).
+    Rows without the spring column count it as 0."""
+    from dem import parse_scene
+    from dem.protocol import Run
+
+    from .builders import scene_text
+
+    run = Run.start(parse_scene(scene_text("hertz_mindlin", count=40, target_phi=0.6)))
+    run.state.stage = "relax"
+    before = {
+        "stage": 1,
+        "kinetic_energy_J": 1.0,
+        "elastic_energy_J": 1.0,
+        "tangential_spring_energy_J": 0.5,
+        "max_overlap_fraction": 0.01,
+    }
+    released = dict(before, kinetic_energy_J=1.3, tangential_spring_energy_J=0.2)
+    assert run._check(released, before) is None
+    created = dict(before, kinetic_energy_J=1.3)  # 2.8 J against at most 1.1 x 2.5 J
+    assert run._check(created, before).startswith("mechanical energy grew")
+    old = {k: v for k, v in before.items() if k != "tangential_spring_energy_J"}
+    assert run._check(dict(old, kinetic_energy_J=1.05), old) is None
