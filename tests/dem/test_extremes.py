@@ -482,3 +482,26 @@ def test_energy_that_moves_from_the_springs_into_motion_is_no_blow_up():
     assert run._check(created, before).startswith("mechanical energy grew")
     old = {k: v for k, v in before.items() if k != "tangential_spring_energy_J"}
     assert run._check(dict(old, kinetic_energy_J=1.05), old) is None
+
+
+def test_a_run_file_written_before_the_spring_energy_was_recorded_resumes(tmp_path):
+    """A file without the column (written by an earlier version) resumes with nan in it,
+    which the energy check skips once, and the run then records the springs' energy."""
+    import h5py
+
+    from dem import io, parse_scene
+    from dem.protocol import Run
+
+    from .builders import scene_text
+
+    text = scene_text("hertz_mindlin", count=40, target_phi=0.6, max_steps=200, sample=100)
+    run = Run.start(parse_scene(text))
+    run.execute(writer=lambda r: io.write_run(tmp_path / "old.h5", r), progress=False)
+    with h5py.File(tmp_path / "old.h5", "a") as f:
+        del f["timeseries/tangential_spring_energy_J"]
+        f.attrs["status"] = "running"
+        f["state"].attrs["stage_step"] = 0  # relax once more
+    resumed = io.resume(tmp_path / "old.h5")
+    assert np.all(np.isnan(resumed.timeseries["tangential_spring_energy_J"]))
+    assert resumed.execute(progress=False) == "budget_exhausted"
+    assert math.isfinite(resumed.timeseries["tangential_spring_energy_J"][-1])
