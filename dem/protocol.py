@@ -335,7 +335,8 @@ class Run:
         if row["max_overlap_fraction"] > bound:
             return (
                 f"overlap xi/R = {row['max_overlap_fraction']:.3g} at step {s.step} exceeds "
-                f"[integrator] max_overlap = {bound:g}, the overlap the time step was made safe for"
+                f"[integrator] max_overlap = {bound:g}, the overlap the time step was made safe "
+                "for (raise it, up to 0.5, for a smaller time step, or compress less)"
             )
         if previous is not None and s.stage == "relax" and previous["stage"] == 1:
             # at constant volume with damping >= 0 the mechanical energy cannot grow; the
@@ -381,6 +382,16 @@ class Run:
             self.sample()
         last_good = self._snapshot()
         previous = self._last_row()
+        # a state handed in beyond max_overlap (or not finite) is refused before its first
+        # step: integrated, it would be kept as "the last good state" of its own blow-up
+        problem = self._check(previous, None)
+        if problem:
+            bar.close()
+            self.status = "blow-up"
+            self.diagnosis = problem + "; refused before the first step of this run"
+            if writer:
+                writer(self)
+            raise BlowUp(self.diagnosis, last_good)
         while True:
             s = self.state
             if s.stage == "compress" and s.stage_step >= n_compress:

@@ -505,3 +505,81 @@ def test_a_run_file_written_before_the_spring_energy_was_recorded_resumes(tmp_pa
     assert np.all(np.isnan(resumed.timeseries["tangential_spring_energy_J"]))
     assert resumed.execute(progress=False) == "budget_exhausted"
     assert math.isfinite(resumed.timeseries["tangential_spring_energy_J"][-1])
+
+
+# --- large overlaps --------------------------------------------------------------------------
+
+
+def _mechanical_energy(engine):
+    """Kinetic plus normal and tangential spring energy (J) of an engine's state."""
+    s = engine.state
+    pairs, spring = engine.springs()
+    net = measure.contact_network(s.position, s.radius, s.box_length, engine.law, pairs, spring)
+    elastic = measure.elastic_energy(net, engine.law)
+    return _total_kinetic_energy(s) + elastic + measure.tangential_spring_energy(net, engine.law)
+
+
+@pytest.mark.parametrize("name", ["hertz", "hertz mu=0.3", "emulsion", "linear"])
+def test_overlaps_up_to_0_4_radius_are_integrated_stably(name):
+    """64 spheres squeezed to phi = 1.4: overlaps xi / R up to 0.35-0.43 (mean 0.16-0.18),
+    settled under the law, agitated with 1 % of the elastic energy and run undamped for
+    4000 steps at 0.1 contact times taken at max_overlap = 0.5 (the largest a scene
+    accepts). Measured: the energy error stays between 1.3e-5 and 2.9e-5 for the
+    frictionless laws (tolerance 1e-4); with mu = 0.3 the energy only falls, 0.19 % to
+    0.92 % below its start as contacts slide (tolerance: never above it).
+    """
+    law = (
+        laws.hertz_mindlin(friction=0.3, **GLASS) if name == "hertz mu=0.3" else _law(name)
+    )
+    x, r, box = overlapping_packing(64, 1.4, 3)
+    e = engine_for(x, r, box, law, damping=0.5, max_overlap=0.5, density=1000.0)
+    e.advance(2000)
+    e.damping_rate = 0.0
+    s = e.state
+    net = measure.contact_network(s.position, s.radius, s.box_length, law)
+    largest = np.max(net.overlap / np.minimum(s.radius[net.i], s.radius[net.j]))
+    assert 0.3 < largest < 0.5
+    v = np.random.default_rng(0).normal(size=(len(r), 3))
+    v -= v.mean(axis=0)
+    v *= math.sqrt(0.01 * _mechanical_energy(e) / (0.5 * np.sum(s.mass[:, None] * v**2)))
+    s.velocity[:] = v
+    start = _mechanical_energy(e)
+    error = []
+    for _ in range(40):
+        e.advance(100)
+        error.append(_mechanical_energy(e) / start - 1)
+    if law.frictional:
+        assert max(error) < 0, error
+    else:
+        assert max(map(abs, error)) < 1e-4, error
+
+
+def test_a_state_beyond_max_overlap_is_refused_before_its_first_step():
+    """What max_overlap does: the contact time (hence dt) is taken at that overlap, and a
+    sample beyond it stops the run. A packing with overlaps up to 0.26 R handed to a
+    relaxation with max_overlap = 0.1 is refused at step 0 with the measured overlap and
+    the remedy in the message (it used to be integrated for one sample interval and then
+    kept as "the last good state" of its own blow-up); with max_overlap = 0.3 it relaxes.
+    The validator refuses max_overlap beyond 0.5."""
+    from dem import SceneError, parse_scene
+    from dem.engine import at_rest
+    from dem.protocol import BlowUp
+
+    from .builders import scene_text
+
+    x, r, box = overlapping_packing(64, 1.0, 3)
+
+    def relaxation(max_overlap):
+        state = at_rest(x, r, RHO_GRAIN, box, False)
+        return relaxation_run(
+            state, max_overlap=max_overlap, friction=0.0, sample=20, max_steps=200, window=10**6
+        )
+
+    refused = relaxation(0.1)
+    with pytest.raises(BlowUp, match=r"xi/R = 0.258 at step 0 exceeds \[integrator\] max_overlap"):
+        refused.execute(progress=False)
+    assert "raise it, up to 0.5" in refused.diagnosis and "before the first step" in refused.diagnosis
+    assert refused.state.step == 0
+    assert relaxation(0.3).execute(progress=False) == "budget_exhausted"
+    with pytest.raises(SceneError, match=r"max_overlap = 0.6: must be a number in \(0, 0.5\]"):
+        parse_scene(scene_text("hertz_mindlin", max_overlap=0.6))
