@@ -583,3 +583,238 @@ def test_a_state_beyond_max_overlap_is_refused_before_its_first_step():
     assert relaxation(0.3).execute(progress=False) == "budget_exhausted"
     with pytest.raises(SceneError, match=r"max_overlap = 0.6: must be a number in \(0, 0.5\]"):
         parse_scene(scene_text("hertz_mindlin", max_overlap=0.6))
+
+
+# --- limits of the laws and dimensional analysis ---------------------------------------------
+
+
+def _compress_and_relax(law, *, time_step=None, damping_rate=None):
+    """100 spheres at phi = 0.64 compressed by 0.2 % of the box in 1000 steps and relaxed
+    1000 more, damping 0.1 / t_c; optionally at a given time step (s) and damping rate
+    (1/s). Returns the engine."""
+    x, r, box = overlapping_packing(100, 0.64, 8)
+    e = engine_for(x, r, box, law, damping=0.1, max_overlap=0.1)
+    if time_step is not None:
+        e.time_step, e.damping_rate = time_step, damping_rate
+    e.advance(1000, -2e-3 * box / 1000)
+    e.advance(1000)
+    return e
+
+
+def _largest_displacement_between(a, b):
+    """Largest |x_a - x_b| under the minimum image (m) of two engines' final positions."""
+    d = a.state.position - b.state.position
+    return np.abs(d - a.state.box_length * np.rint(d / a.state.box_length)).max()
+
+
+def test_vanishing_friction_converges_linearly_to_the_frictionless_path():
+    """The frictional path (springs, spins, torques) with mu -> 0 against the frictionless
+    one at the same time step and damping, over a compression and relaxation of 2000
+    steps. Measured: mu = 1e-300 differs by 3.7e-14 R (round-off: the frictional
+    neighbour rows are sorted, so forces are summed in another order); mu = 1e-9 and 1e-6
+    by 1.10e-8 R and 1.10e-5 R, linear in mu (1.1e1 R per unit mu) as a first-order
+    perturbation must be.
+
+    Noticed: a scene's time step jumps by sqrt(k_n / (3.5 k_t)) = 0.567 between mu = 0 and
+    any mu > 0 (the contact time includes the rotational mode), so the same per-step
+    compression rate is 1.8 times faster in contact times for mu = 0: compare scenes across
+    mu = 0 knowing that.
+    """
+    frictionless = laws.hertz_mindlin(friction=0.0, **GLASS)
+    reference = _compress_and_relax(frictionless)
+    same_step = dict(time_step=reference.time_step, damping_rate=reference.damping_rate)
+    gap = {
+        mu: _largest_displacement_between(
+            _compress_and_relax(laws.hertz_mindlin(friction=mu, **GLASS), **same_step),
+            reference,
+        )
+        / R_GRAIN
+        for mu in (1e-300, 1e-9, 1e-6)
+    }
+    assert gap[1e-300] < 1e-12, gap
+    assert gap[1e-9] / 1e-9 == pytest.approx(gap[1e-6] / 1e-6, rel=1e-2), gap
+    mass = reference.state.mass
+    frictional = laws.hertz_mindlin(friction=1e-6, **GLASS)
+    ratio = frictional.contact_time(mass, reference.state.radius, 0.1) / (
+        frictionless.contact_time(mass, reference.state.radius, 0.1)
+    )
+    g, nu = GLASS["shear_modulus"], GLASS["poisson_ratio"]
+    k_t_over_k_n = (4 * g / (2 - nu)) / (0.75 * 2 / 3 * 4 * g / (1 - nu))
+    assert ratio == pytest.approx(1 / math.sqrt(3.5 * k_t_over_k_n), rel=1e-12)
+
+
+def test_large_friction_converges_to_infinite_friction():
+    """The same compression with mu from 0.3 to 1e9 against mu = inf. Measured (stress,
+    largest component, relative): 9.5e-3 at mu = 0.3, 7.8e-4 at 10, 1.2e-5 at 1e3, 6.5e-6
+    at 1e6, and bit for bit from 1e9. The convergence is not uniform because Mindlin's
+    |F_t| / F_n grows like slip / xi at first touch: measured up to 3.1e6, on a contact of
+    xi = 6.8e-8 R, so mu = 1e6 still caps a few new contacts."""
+
+    def stress(e):
+        s = e.state
+        pairs, spring = e.springs()
+        net = measure.contact_network(s.position, s.radius, s.box_length, e.law, pairs, spring)
+        return measure.stress_tensor(net, s.box_length)
+
+    infinite = stress(_compress_and_relax(laws.hertz_mindlin(friction=math.inf, **GLASS)))
+    gap = {}
+    for mu in (0.3, 10.0, 1e3, 1e6, 1e9):
+        e = _compress_and_relax(laws.hertz_mindlin(friction=mu, **GLASS))
+        gap[mu] = np.abs(stress(e) - infinite).max() / np.abs(infinite).max()
+    assert gap[0.3] > 1e-3 and gap[1e6] < 2e-5 and gap[1e9] == 0.0, gap
+    assert gap[0.3] > gap[10.0] > gap[1e3] > gap[1e6], gap
+
+
+def _law_file_of_exponent_one(tmp_path):
+    """A law file f = c sigma l (R/l)^0 (xi/l)^1 with c = pi / a = 4 pi: the linear law."""
+    import json
+
+    from .builders import PAPER_LAW_FILE
+
+    data = json.loads(PAPER_LAW_FILE.read_text())
+    data.update(
+        area_prefactor=0.25,
+        area_exponent=1.0,
+        force_prefactor=4 * math.pi,
+        force_exponent=1.0,
+        radius_exponent=0.0,
+        confidence_intervals={},
+    )
+    path = tmp_path / "exponent_one.json"
+    path.write_text(json.dumps(data))
+    return path
+
+
+def _run_scene(text):
+    from dem import parse_scene
+    from dem.protocol import Run
+
+    run = Run.start(parse_scene(text), threads=1)
+    return run, run.execute(progress=False)
+
+
+def test_emulsion_law_of_exponent_one_is_the_linear_law(tmp_path):
+    """A law file of exponent 1 and prefactor 4 pi gives K = 4 pi sigma, the linear law,
+    and a compress-and-relax run of 60 droplets identical to the linear scene's bit for
+    bit (same kernel branch). The general power kernel (x^p by exp(p ln x)) at n = 1 gives
+    the linear forces to the last bit as well (measured: identical)."""
+    from dem._kernels.forces import LINEAR, POWER, frictionless_forces
+
+    from .builders import PAPER_LAW_FILE, scene_text
+
+    law_file = _law_file_of_exponent_one(tmp_path)
+    emulsion_law = laws.emulsion(laws.read_law_file(law_file), 9.8e-3, 1e-6)
+    linear_law = laws.linear(9.8e-3, 1e-6)
+    assert emulsion_law.prefactor == linear_law.prefactor and emulsion_law.exponent == 1.0
+
+    common = dict(count=60, target_phi=0.72, max_steps=1000, window=10**6, sample=250)
+    linear_run, linear_status = _run_scene(scene_text("linear", **common))
+    text = scene_text("emulsion", **common).replace(str(PAPER_LAW_FILE), str(law_file))
+    assert str(law_file) in text
+    emulsion_run, emulsion_status = _run_scene(text)
+    assert emulsion_status == linear_status
+    np.testing.assert_array_equal(emulsion_run.state.position, linear_run.state.position)
+    for column in ("pressure_Pa", "coordination_number", "kinetic_energy_J"):
+        np.testing.assert_array_equal(
+            emulsion_run.timeseries[column], linear_run.timeseries[column], err_msg=column
+        )
+
+    e = linear_run.engine
+    forces = []
+    for kind in (LINEAR, POWER):
+        out = np.zeros_like(e.state.force)
+        frictionless_forces(
+            e.state.position,
+            e.state.radius,
+            e.state.box_length,
+            e._neighbours,
+            (linear_law.prefactor, 1.0, kind, 0.0, 0.0),
+            e._chunking,
+            e.buffer,
+            out,
+        )
+        forces.append(out)
+    assert np.abs(forces[0]).max() > 0
+    np.testing.assert_array_equal(forces[1], forces[0])
+
+
+def _scaled_scene(law, stiffness=1.0, length=1.0, tmp_path=None):
+    """TOML of a 60-particle compress-and-relax scene (3400 steps) whose stiffness
+    (G, or sigma) is multiplied by ``stiffness`` and every length (radii, and the emulsion
+    law's length unit) by ``length``; returns (text, pressure scale in Pa)."""
+    import json
+
+    from .builders import PAPER_LAW_FILE, scene_text
+
+    text = scene_text(
+        law,
+        count=60,
+        target_phi=0.68 if law == "hertz_mindlin" else 0.72,
+        max_steps=2000,
+        window=10**6,
+        sample=250,
+        friction=0.3,
+    )
+    if law == "hertz_mindlin":
+        modulus, radius = 5e6 * stiffness, 1e-4 * length
+        text = text.replace("shear_modulus_Pa = 29e9", f"shear_modulus_Pa = {modulus!r}")
+        return text.replace("radius_m = 1e-4", f"radius_m = {radius!r}"), modulus
+    tension, radius = 4.9e-6 * stiffness, 1e-6 * length
+    text = text.replace("surface_tension_N_per_m = 9.8e-3", f"surface_tension_N_per_m = {tension!r}")
+    text = text.replace("radius_mean_m = 1e-6", f"radius_mean_m = {radius!r}")
+    if law == "emulsion":
+        data = json.loads(PAPER_LAW_FILE.read_text())
+        data["length_unit_m"] *= length  # Eq. 8 has a length unit: it scales with the drops
+        path = tmp_path / f"law_{length!r}.json"
+        path.write_text(json.dumps(data))
+        text = text.replace(str(PAPER_LAW_FILE), str(path))
+    return text, tension / radius
+
+
+@pytest.mark.parametrize("law", ["hertz_mindlin", "emulsion", "linear"])
+@pytest.mark.parametrize(
+    "change", ["stiffness x 1e6", "stiffness x 2^20", "particles 1e6 times smaller"]
+)
+def test_results_in_reduced_units_do_not_depend_on_the_units(law, change, tmp_path):
+    """Dimensional analysis: with dt, damping and compression rate set in contact times and
+    diameters per step, a stiffer material or smaller particles run the same dynamics in
+    reduced units (x / R, P over G or sigma / R, phi, Z). Hertz-Mindlin (mu = 0.3, G from
+    5e6 Pa, R = 1e-4 m), Eq. 8 and the linear law (sigma from 4.9e-6 N/m, R = 1 um), 60
+    particles compressed to phi = 0.68 or 0.72 and relaxed, 3400 steps.
+
+    Measured: stiffness x 2^20 is bit for bit the same run (every factor is a power of 2,
+    and dt scales by 2^-10 exactly). Stiffness x 1e6: final P to 7e-15, positions to
+    1.2e-12 R, the pressure series to 2.7e-12 of its peak. Particles of 1e-10 m (grains)
+    and 1e-12 m (droplets, the law's length unit with them): final P to 8e-14, positions
+    to 8e-11 R, the series to 2.5e-11 (the compression amplifies round-off). Tolerances
+    1e-12 (final P), 1e-9 R, 1e-9 of the peak.
+    """
+    stiffness = {"stiffness x 1e6": 1e6, "stiffness x 2^20": 2.0**20}.get(change, 1.0)
+    length = 1e-6 if change == "particles 1e6 times smaller" else 1.0
+    results = []
+    for factors in ((1.0, 1.0), (stiffness, length)):
+        text, pressure_scale = _scaled_scene(law, *factors, tmp_path=tmp_path)
+        run, status = _run_scene(text)
+        radius = float(np.mean(run.state.radius))
+        summary = run.summary()
+        results.append(
+            (
+                status,
+                run.state.step,
+                run.state.position / radius,
+                np.asarray(run.timeseries["pressure_Pa"]) / pressure_scale,
+                summary["phi"],
+                summary["coordination_number"],
+            )
+        )
+    (status0, steps0, x0, p0, phi0, z0), (status1, steps1, x1, p1, phi1, z1) = results
+    assert (status1, steps1, z1) == (status0, steps0, z0)
+    assert p0[-1] > 0
+    if change == "stiffness x 2^20":
+        np.testing.assert_array_equal(x1, x0)
+        np.testing.assert_array_equal(p1, p0)
+    else:
+        np.testing.assert_allclose(x1, x0, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(p1, p0, rtol=0, atol=1e-9 * p0.max())
+        assert p1[-1] == pytest.approx(p0[-1], rel=1e-12)
+        assert phi1 == pytest.approx(phi0, rel=1e-13)
