@@ -42,6 +42,20 @@ PHI_C_SEARCH = 0.1
 Z_C_SEARCH = 3.0
 # the second, narrower fit range: jammed packings within this of the lowest jammed phi
 NEAR_RANGE = 0.02
+# each fit of a group, as the flags name it, and its parameters
+FIT_NAMES = {
+    "pressure_fit": ("pressure fit (Eq. 13)", {"threshold": "phi_c", "exponent": "alpha"}),
+    "pressure_fit_near": ("pressure fit near phi_c", {"threshold": "phi_c", "exponent": "alpha"}),
+    "coordination_fit": ("Z fit, rattlers removed (Eq. 14)", {"offset": "Z_c", "exponent": "beta"}),
+    "coordination_fit_paper_z": (
+        "Z fit, floaters excluded (Eq. 14)",
+        {"offset": "Z_c", "exponent": "beta"},
+    ),
+    "stress_coordination_fit": (
+        "sigma ~ (Z - Z_c)^x fit (Eq. 19)",
+        {"threshold": "Z_c", "exponent": "x"},
+    ),
+}
 
 
 def load_index(study_dir) -> pd.DataFrame:
@@ -174,6 +188,11 @@ def _fits(jammed, res, confidence) -> dict:
         )
     if p_fit.threshold_at_bound:
         res["flags"].append("fitted phi_c sits at the edge of its search range")
+    if not math.isfinite(low):
+        res["flags"].append(
+            "no unjammed packing below the jammed ones: phi_c is not bracketed from below, "
+            "the fitted phi_c extrapolates the jammed side"
+        )
     for key, column in (
         ("coordination_fit", "coordination_number_rattlers_removed"),
         ("coordination_fit_paper_z", "coordination_number"),
@@ -200,7 +219,40 @@ def _fits(jammed, res, confidence) -> dict:
             ).as_dict()
         except ValueError as err:
             res["flags"].append(f"sigma ~ (Z - Z_c)^x fit failed: {err}")
+    res["flags"] += _unbounded_flags(out)
     return out
+
+
+def _unbounded_flags(out) -> list[str]:
+    """One flag per fit whose estimate or interval ends sit on a limit of the search: there
+    the numbers are the limit, not what the data say."""
+    flags = []
+    low_beta, high_beta = fits.EXCESS_EXPONENT_RANGE
+    for key, (name, parameters) in FIT_NAMES.items():
+        fit = out.get(key)
+        if not fit:
+            continue
+        open_ends = []
+        for field, label in parameters.items():
+            low, high = fit[f"{field}_interval_open"]
+            sides = [side for side, is_open in (("below", low), ("above", high)) if is_open]
+            if sides:
+                open_ends.append(f"{label} ({' and '.join(sides)})")
+        at_edge = []
+        if key != "pressure_fit" and fit.get("threshold_at_bound"):
+            at_edge.append(parameters["threshold"])
+        if "offset" in parameters and not (
+            low_beta * (1 + 1e-6) < fit["exponent"] < high_beta * (1 - 1e-6)
+        ):
+            at_edge.append("beta")
+        if at_edge:
+            flags.append(f"{name}: fitted {' and '.join(at_edge)} at the edge of the search range")
+        if open_ends:
+            flags.append(
+                f"{name}: the data do not bound {', '.join(open_ends)}; those interval "
+                "ends are limits of the search, not of the confidence"
+            )
+    return flags
 
 
 def table_one(results: list[dict], paper_csv) -> pd.DataFrame:

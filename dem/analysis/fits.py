@@ -292,7 +292,8 @@ def threshold_power_law_fit(
     Raises
     ------
     ValueError
-        Too few points, nonpositive or nonfinite values, mismatched lengths.
+        Too few points, nonpositive or nonfinite values, mismatched lengths, y the same at
+        every x.
 
     Notes
     -----
@@ -327,6 +328,7 @@ def threshold_power_law_fit(
     if np.any(y <= 0):
         bad = int(np.count_nonzero(y <= 0))
         raise ValueError(f"y must be positive for a fit on log y; {bad} value(s) are <= 0")
+    _check_varies(y)
     x_min, x_max = float(x.min()), float(x.max())
     span = x_max - x_min
     farthest = THRESHOLD_FARTHEST * span
@@ -396,7 +398,7 @@ def excess_power_law_fit(x, y, x_c, *, x_c_interval=None, confidence=0.95) -> Ex
     Raises
     ------
     ValueError
-        Too few points, nonfinite values, x_c not below min(x).
+        Too few points, nonfinite values, x_c not below min(x), y the same at every x.
 
     Notes
     -----
@@ -416,6 +418,7 @@ def excess_power_law_fit(x, y, x_c, *, x_c_interval=None, confidence=0.95) -> Ex
     """
     _check_confidence(confidence)
     x, y = _series(x, y)
+    _check_varies(y)
     x_c = float(x_c)
     if not (math.isfinite(x_c) and x_c < x.min()):
         raise ValueError(f"x_c = {x_c:g} must be finite and below min(x) = {x.min():g}")
@@ -583,6 +586,16 @@ def gaussian_fit(values) -> GaussianFit:
 def _check_confidence(confidence):
     if not 0.0 < confidence < 1.0:
         raise ValueError(f"confidence = {confidence!r} must lie in (0, 1)")
+
+
+def _check_varies(y):
+    # a constant y fits every threshold (or exponent) exactly: the residuals vanish, the
+    # profile-likelihood intervals collapse to points and would read as certainties
+    if np.all(y == y[0]):
+        raise ValueError(
+            f"y = {y[0]:g} at every x: no power law in x to fit (the threshold and the "
+            "exponent are undetermined)"
+        )
 
 
 def _series(x, y):

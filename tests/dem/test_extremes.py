@@ -528,9 +528,7 @@ def test_overlaps_up_to_0_4_radius_are_integrated_stably(name):
     frictionless laws (tolerance 1e-4); with mu = 0.3 the energy only falls, 0.19 % to
     0.92 % below its start as contacts slide (tolerance: never above it).
     """
-    law = (
-        laws.hertz_mindlin(friction=0.3, **GLASS) if name == "hertz mu=0.3" else _law(name)
-    )
+    law = laws.hertz_mindlin(friction=0.3, **GLASS) if name == "hertz mu=0.3" else _law(name)
     x, r, box = overlapping_packing(64, 1.4, 3)
     e = engine_for(x, r, box, law, damping=0.5, max_overlap=0.5, density=1000.0)
     e.advance(2000)
@@ -578,7 +576,9 @@ def test_a_state_beyond_max_overlap_is_refused_before_its_first_step():
     refused = relaxation(0.1)
     with pytest.raises(BlowUp, match=r"xi/R = 0.258 at step 0 exceeds \[integrator\] max_overlap"):
         refused.execute(progress=False)
-    assert "raise it, up to 0.5" in refused.diagnosis and "before the first step" in refused.diagnosis
+    assert (
+        "raise it, up to 0.5" in refused.diagnosis and "before the first step" in refused.diagnosis
+    )
     assert refused.state.step == 0
     assert relaxation(0.3).execute(progress=False) == "budget_exhausted"
     with pytest.raises(SceneError, match=r"max_overlap = 0.6: must be a number in \(0, 0.5\]"):
@@ -625,8 +625,7 @@ def test_vanishing_friction_converges_linearly_to_the_frictionless_path():
     same_step = dict(time_step=reference.time_step, damping_rate=reference.damping_rate)
     gap = {
         mu: _largest_displacement_between(
-            _compress_and_relax(laws.hertz_mindlin(friction=mu, **GLASS), **same_step),
-            reference,
+            _compress_and_relax(laws.hertz_mindlin(friction=mu, **GLASS), **same_step), reference
         )
         / R_GRAIN
         for mu in (1e-300, 1e-9, 1e-6)
@@ -760,7 +759,9 @@ def _scaled_scene(law, stiffness=1.0, length=1.0, tmp_path=None):
         text = text.replace("shear_modulus_Pa = 29e9", f"shear_modulus_Pa = {modulus!r}")
         return text.replace("radius_m = 1e-4", f"radius_m = {radius!r}"), modulus
     tension, radius = 4.9e-6 * stiffness, 1e-6 * length
-    text = text.replace("surface_tension_N_per_m = 9.8e-3", f"surface_tension_N_per_m = {tension!r}")
+    text = text.replace(
+        "surface_tension_N_per_m = 9.8e-3", f"surface_tension_N_per_m = {tension!r}"
+    )
     text = text.replace("radius_mean_m = 1e-6", f"radius_mean_m = {radius!r}")
     if law == "emulsion":
         data = json.loads(PAPER_LAW_FILE.read_text())
@@ -818,3 +819,174 @@ def test_results_in_reduced_units_do_not_depend_on_the_units(law, change, tmp_pa
         np.testing.assert_allclose(p1, p0, rtol=0, atol=1e-9 * p0.max())
         assert p1[-1] == pytest.approx(p0[-1], rel=1e-12)
         assert phi1 == pytest.approx(phi0, rel=1e-13)
+
+
+# --- fits at their extremes ------------------------------------------------------------------
+
+
+PHI = 0.64 + np.logspace(-3, -1, 10)
+
+
+def test_fits_refuse_three_points_zero_pressures_and_constant_data():
+    """Fail loudly: 3 points (3 parameters need a fourth for an interval), all-zero
+    pressures (no log), and a constant response, which every threshold fits exactly: its
+    intervals collapsed to points (measured before: alpha = 0 [0, 0], beta = 1e-3
+    [1e-3, 1e-3], Z_c = 6 [6, 6], none flagged open) and read as certainties."""
+    from dem.analysis import fits
+
+    pressure = 1e6 * (PHI - 0.64) ** 1.5
+    with pytest.raises(ValueError, match="at least 4 points to fit 3 parameters"):
+        fits.threshold_power_law_fit(PHI[:3], pressure[:3])
+    with pytest.raises(ValueError, match="must be positive .* 10 value"):
+        fits.threshold_power_law_fit(PHI, np.zeros(10))
+    with pytest.raises(ValueError, match="at every x: no power law"):
+        fits.threshold_power_law_fit(PHI, np.full(10, 50.0))
+    with pytest.raises(ValueError, match="at every x: no power law"):
+        fits.excess_power_law_fit(PHI, np.full(10, 6.0), 0.64)
+    with pytest.raises(ValueError, match="at least 4 points"):
+        fits.excess_power_law_fit(PHI[:3], [6.1, 6.2, 6.3], 0.64)
+
+
+@pytest.mark.parametrize("shape", ["flat", "pure noise", "exponential", "falling"])
+def test_a_fit_to_data_without_a_power_law_reports_what_it_cannot_bound(shape):
+    """Pressures with no threshold power law (flat with 5 % scatter, log-normal noise of
+    sd 1, exp(30 phi), falling with phi) over phi in [0.65, 0.75]. Measured: the phi_c
+    interval reaches the search limit 0.55 and is flagged open there in every case; flat:
+    alpha = 0.06 [-0.03, 0.27], open both sides; noise: alpha = -0.04 [-4.4, 2.7], phi_c
+    at the edge; exponential: alpha = 4.3, phi_c at the edge; falling: alpha = -3.05,
+    phi_c at the edge."""
+    from dem.analysis import fits
+
+    rng = np.random.default_rng(5)
+    phi = np.linspace(0.65, 0.75, 10)
+    y = {
+        "flat": 100 * np.exp(0.05 * rng.standard_normal(10)),
+        "pure noise": np.exp(rng.standard_normal(10)),
+        "exponential": np.exp(30 * phi + 0.01 * rng.standard_normal(10)),
+        "falling": 100 * (0.8 - phi) ** 2 * np.exp(0.01 * rng.standard_normal(10)),
+    }[shape]
+    fit = fits.threshold_power_law_fit(phi, y, lowest_threshold=phi.min() - 0.1)
+    assert fit.threshold_interval_open[0]
+    assert fit.threshold_interval[0] == pytest.approx(fit.threshold_search_range[0])
+    assert fit.threshold_at_bound == (shape != "flat")
+    if shape == "flat":
+        assert fit.exponent_interval[0] < 0 < fit.exponent_interval[1]
+
+
+def test_one_sided_data_far_above_phi_c_give_honest_intervals():
+    """All ten packings far above phi_c (phi - phi_c in [0.05, 0.1], 2 % log-normal
+    noise, 200 seeded repeats): the intervals of phi_c and alpha cover the planted 0.64
+    and 1.5 in 94 % and 94 % of repeats (expected 95 %, sd 1.5 %), and the phi_c interval
+    is flagged open in 55 % of them: the data are one-sided and often do not bound it."""
+    from dem.analysis import fits
+
+    rng = np.random.default_rng(20050704)
+    phi = 0.64 + np.linspace(0.05, 0.1, 10)
+    clean = 1e6 * (phi - 0.64) ** 1.5
+    covered, flagged = np.zeros(2), 0
+    for _ in range(200):
+        y = clean * np.exp(0.02 * rng.standard_normal(10))
+        fit = fits.threshold_power_law_fit(phi, y, lowest_threshold=phi.min() - 0.1)
+        covered += [
+            fit.threshold_interval[0] <= 0.64 <= fit.threshold_interval[1],
+            fit.exponent_interval[0] <= 1.5 <= fit.exponent_interval[1],
+        ]
+        flagged += any(fit.threshold_interval_open) or fit.threshold_at_bound
+    assert np.all((0.90 <= covered / 200) & (covered / 200 <= 0.985)), covered / 200
+    assert flagged > 50
+
+
+def _study_frame(phi, pressure, z, verdict):
+    """An index as :func:`dem.analysis.critical.load_index` builds it, one group."""
+    import pandas as pd
+
+    n = len(phi)
+    return pd.DataFrame(
+        dict(
+            group=0,
+            label="emulsion",
+            law="emulsion",
+            friction=0.0,
+            compression_rate_diameter_per_step=1e-3,
+            compression_rate_diameter_per_contact_time=0.01,
+            compression_speed_m_per_s=1.0,
+            paper_rate_m_per_s=1.0,
+            n_particles=100,
+            seed=np.arange(n) % 2,
+            verdict=verdict,
+            phi=phi,
+            series="s",
+            relaxation_drift=0.0,
+            pressure_Pa=pressure,
+            coordination_number_rattlers_removed=z,
+            coordination_number=z,
+        )
+    )
+
+
+@pytest.mark.parametrize(
+    "case",
+    ["power law", "all above phi_c", "all below phi_c", "3 jammed", "no power law", "constant"],
+)
+def test_study_analysis_flags_every_fit_it_cannot_trust(case):
+    """``dem analyze``'s group fits on synthetic indexes: 4 unjammed packings below
+    phi_c = 0.64 and 10 jammed ones with P = 1e3 (phi - phi_c)^1.28 (5 % noise) and
+    Z = 6 + 5 (phi - phi_c)^0.5 (noise 0.02) raise no flag; each degenerate index does:
+    no unjammed packing (phi_c not bracketed from below), no jammed one, 3 jammed, a
+    pressure and Z with no trend (every interval open at the search limits, now said so
+    fit by fit; before, only phi_c's edge was flagged and Z_c = 6.0 [-1069, 3298] went
+    unremarked), a constant pressure (the fit refuses). Each flag names the reason."""
+    from dem.analysis import critical
+
+    rng = np.random.default_rng(3)
+    below = np.linspace(0.60, 0.635, 4)
+    pressure = 1e3 * (PHI - 0.64) ** 1.28 * np.exp(0.05 * rng.standard_normal(10))
+    z = 6 + 5 * (PHI - 0.64) ** 0.5 + 0.02 * rng.standard_normal(10)
+    unjammed, jammed = ["unjammed"] * 4, ["jammed"] * 10
+    zeros = np.zeros(4)
+    frame = {
+        "power law": (
+            np.r_[below, PHI],
+            np.r_[zeros, pressure],
+            np.r_[zeros, z],
+            unjammed + jammed,
+        ),
+        "all above phi_c": (PHI, pressure, z, jammed),
+        "all below phi_c": (below, zeros, zeros, unjammed),
+        "3 jammed": (
+            np.r_[below, PHI[:3]],
+            np.r_[zeros, pressure[:3]],
+            np.r_[zeros, z[:3]],
+            unjammed + jammed[:3],
+        ),
+        "no power law": (
+            np.r_[below, PHI],
+            np.r_[zeros, 50 * np.exp(0.05 * rng.standard_normal(10))],
+            np.r_[zeros, rng.normal(6, 0.5, 10)],
+            unjammed + jammed,
+        ),
+        "constant": (
+            np.r_[below, PHI],
+            np.r_[zeros, np.full(10, 50.0)],
+            np.r_[zeros, z],
+            unjammed + jammed,
+        ),
+    }[case]
+    result = critical.group_fits(_study_frame(*frame))[0]
+    flags = " | ".join(result["flags"])
+    expected = {
+        "power law": None,
+        "all above phi_c": "not bracketed from below",
+        "all below phi_c": "only 0 jammed packings: no fit",
+        "3 jammed": "only 3 jammed packings: no fit",
+        "no power law": "rattlers removed (Eq. 14): the data do not bound Z_c (below and above)",
+        "constant": "pressure fit failed: y = 50 at every x: no power law",
+    }[case]
+    if expected is None:
+        assert result["flags"] == []
+        low, high = result["pressure_fit"]["exponent_interval"]
+        assert low < 1.28 < high
+    else:
+        assert expected in flags, flags
+    if case in ("all below phi_c", "3 jammed", "constant"):
+        assert result["pressure_fit"] is None and result["coordination_fit"] is None
