@@ -133,7 +133,10 @@ def test_pressure_follows_the_law_power_down_to_phi_minus_phi_c_of_1e_minus_9(
     Measured: P within 4.4e-7 of the closed form at every point (worst at phi - phi_c =
     1e-9, tolerance 1e-6); the threshold fit (phi_c free, as ``dem analyze`` fits)
     recovers phi_c to 2e-14 and the law's exponent n to 4.4e-6 (Hertz; the curvature of
-    P in phi - phi_c over the range, tolerance 2e-5), the interval holding n.
+    P in phi - phi_c over the range, tolerance 2e-5), the interval holding n. The shift
+    rounds every coordinate to 4e-13 R, 1e-3 of the smallest overlap, yet P moves by less
+    than 1e-6: in a balanced crystal the virial is stationary to first order in the
+    displacements, so it is the pair test above that probes the forces.
     """
     from dem.analysis import fits
 
@@ -202,11 +205,17 @@ def dynamical_matrix_top_mode(position, radius, box, law, density, rotations):
         stiffness[ti, tj] -= pair[c]
         stiffness[tj, ti] -= pair[c]
         if rotations:
-            slip = np.zeros((3, dof * n))
-            slip[:, ti], slip[:, tj] = np.eye(3), -np.eye(3)
-            slip[:, dof * i + 3 : dof * i + 6] = (radius[i] - net.overlap[c]) * cross[c]
-            slip[:, dof * j + 3 : dof * j + 6] = (radius[j] - net.overlap[c]) * cross[c]
-            stiffness += k_t[c] * slip.T @ (np.eye(3) - nn[c]) @ slip
+            # slip of the contact point from (x_i, theta_i, x_j, theta_j)
+            slip = np.hstack(
+                [
+                    np.eye(3),
+                    (radius[i] - net.overlap[c]) * cross[c],
+                    -np.eye(3),
+                    (radius[j] - net.overlap[c]) * cross[c],
+                ]
+            )
+            rows = np.r_[dof * i : dof * i + 6, dof * j : dof * j + 6]
+            stiffness[np.ix_(rows, rows)] += k_t[c] * slip.T @ (np.eye(3) - nn[c]) @ slip
     mass = density * 4 / 3 * math.pi * radius**3
     inertia = 2 / 5 * mass * radius**2
     per_dof = np.column_stack([mass] * 3 + ([inertia] * 3 if rotations else [])).ravel()
@@ -255,7 +264,8 @@ def test_stability_limit_of_a_dense_packing_is_that_of_its_fastest_mode(friction
     exceeds its start for dt < 2 / omega and grows without bound beyond.
 
     Measured: 2 / omega = 1.57 contact times frictionless and 1.47 with rotations (t_c at
-    the scene default max_overlap = 0.1; the validator allows at most 0.408). At 0.99 of it
+    the scene default max_overlap = 0.1), more than twice the 0.408 a scene may ask for
+    (asserted). At 0.99 of it
     the kinetic energy stays at or below 0.9989 of its start over 400 steps; at 1.01 it
     grows 3.7e22 (frictionless) and 4.2e37 (rotations) times.
     """
@@ -298,7 +308,7 @@ def test_rotational_stability_limit_of_a_frictional_chain_is_sqrt_of_inertia_ove
     k_t = 4 * GLASS["shear_modulus"] / (2 - GLASS["poisson_ratio"]) * math.sqrt(r * overlap)
     limit = math.sqrt(2 / 5 * mass * r**2 / (k_t * (r - overlap) ** 2))
     spin = np.zeros((n, 3))
-    spin[:, 2] = 1e-9 * r * (2 / limit) / r  # a rim speed of 1e-9 R omega
+    spin[:, 2] = 1e-9 * 2 / limit  # rad/s: a rim speed of 1e-9 R omega
     growth = {}
     for fraction in (0.995, 1.005):
         e = engine_for(x, np.full(n, r), box, law)
@@ -436,7 +446,13 @@ def test_a_stable_frictional_relaxation_releasing_its_springs_is_no_blow_up(fric
 def test_an_unstable_frictional_relaxation_trips_the_energy_check():
     """The same loaded packing (mu = 0.5) at 1.5 times the rotational limit of its
     dynamical matrix: measured, the mechanical energy, springs included, grew from
-    1.95e-4 J to 2.16e-4 J in the first 20 steps, and the run is stopped there."""
+    1.95e-4 J to 2.16e-4 J in the first 20 steps, and the run is stopped there.
+
+    Left alone, measured: at 1.01 to 1.1 times the limit the unstable mode saturates at
+    the Coulomb cap (mu = 0.5), its energy stops growing and no check fires; the run ends
+    budget_exhausted, never steady. A scene cannot get there: the validator keeps dt at
+    most 0.408 t_c, 3.6 times inside the limit of 1.47 t_c.
+    """
     from dem.protocol import BlowUp
 
     x, r, box = relaxed_packing()
@@ -460,8 +476,8 @@ def test_an_unstable_frictional_relaxation_trips_the_energy_check():
 def test_energy_that_moves_from_the_springs_into_motion_is_no_blow_up():
     """The check's arithmetic on two rows: 0.3 J leaving the tangential springs for the
     kinetic energy conserves the mechanical energy; 0.3 J appearing from nowhere is a
-    blow-up (kinetic plus normal energy alone, 2.3 J against 1.1 x 2 J, called both so).
-    Rows without the spring column count it as 0."""
+    blow-up. Kinetic plus normal energy alone (2.3 J against at most 1.1 x 2 J) called
+    both a blow-up. Rows without the spring column count it as 0."""
     from dem import parse_scene
     from dem.protocol import Run
 
