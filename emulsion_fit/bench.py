@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import csv
 import json
+import math
 import time
 
 import numpy as np
@@ -225,7 +226,10 @@ def robustness_row(c, box_length_um, fit_options):
         sheet_estimate=(r.calibration["facet"] or {}).get("sheet_grey_um")
         if isinstance(r.calibration.get("facet"), dict)
         else None,
-        sheet_true=(c["facet_grey"] - c["droplet_grey"]) * c["facet_thickness_um"],
+        sheet_true=(c["facet_grey"] - c["droplet_grey"])
+        * c["facet_thickness_um"]
+        # the phantom's facet has a Gaussian normal profile of that FWHM, synth's a slab
+        * (math.sqrt(math.pi / (4 * math.log(2))) if c["generator"] == "phantom" else 1.0),
         warnings=";".join(w["code"] for w in r.warnings),
         **_check_values(r),
         wall_time_s=time.perf_counter() - t,
@@ -245,6 +249,7 @@ def _check_values(r):
         contact_residual_ratio=r.checks.get("contact_residual_ratio"),
         orientation_split_sigmas=split.get("sigmas"),
         orientation_split_difference=split.get("difference"),
+        radius_definition_difference=(r.checks.get("radius_definition") or {}).get("difference"),
     )
 
 
@@ -301,6 +306,7 @@ ROBUSTNESS_COLUMNS = [
     "contact_residual_ratio",
     "orientation_split_sigmas",
     "orientation_split_difference",
+    "radius_definition_difference",
     "wall_time_s",
     "render_s",
     "error",

@@ -402,7 +402,9 @@ def _fit_edges(
         remap[keep_drop] = np.arange(keep_drop.sum())
         flat, local, y, w = flat[keep], remap[local[keep]], y[keep], w[keep]
         other, patch = other[keep], patch[keep]
-        x = np.concatenate([x[: 4 * len(used)].reshape(-1, 4)[keep_drop].ravel(), x[4 * len(used) :]])
+        x = np.concatenate(
+            [x[: 4 * len(used)].reshape(-1, 4)[keep_drop].ravel(), x[4 * len(used) :]]
+        )
         used = used[keep_drop]
     nd = len(used)
     dof = max(len(flat) - len(x), 1)

@@ -90,6 +90,7 @@ def _fit_options(args):
         facet_thickness_um=args.facet_thickness_um,
         psf_sigma_um=tuple(args.psf_sigma) if args.psf_sigma else None,
         area_estimator=args.area_estimator,
+        radius_definition=args.radius,
         method=args.method,
         deming_ratio=args.deming_ratio,
         n_bootstrap=args.bootstrap,
@@ -156,6 +157,13 @@ def format_report(law):
     ratio = r.get("checks", {}).get("contact_residual_ratio")
     if ratio is not None:
         lines.append(f"check: residual around contacts / inside droplets = {ratio:.2f}")
+    rd = r.get("checks", {}).get("radius_definition")
+    if rd:
+        lines.append(
+            f"check: with the {rd['other']} radius instead of the {rd['definition']} radius b "
+            f"would be {rd['b_other']:.3f} [{rd['ci_b_other'][0]:.3f}, {rd['ci_b_other'][1]:.3f}]"
+            f" ({rd['difference']:+.3f}), a {rd['a_other']:.3f}"
+        )
     ci_sys = r.get("checks", {}).get("ci_area_exponent_with_systematic")
     if ci_sys:
         lines.append(f"b with the orientation systematic: [{ci_sys[0]:.3f}, {ci_sys[1]:.3f}]")
@@ -408,6 +416,14 @@ def build_parser():
         "--facet-thickness-um",
         type=_positive("facet-thickness-um"),
         help="facet thickness of the template (um, default 0.4)",
+    )
+    f.add_argument(
+        "--radius",
+        choices=["sphere", "volume"],
+        default="sphere",
+        help="undeformed radius R in xi = (R1 + R2 - d) / 2: sphere: the fitted sphere's "
+        "(the paper's reconstruction; default); volume: the ball with the reconstructed "
+        "droplet's volume (liquid droplets keep theirs). fit reports b under the other too",
     )
     f.add_argument(
         "--area-estimator",

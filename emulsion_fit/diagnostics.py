@@ -21,6 +21,14 @@ when the model holds, and each warning names what it saw and what it may bias:
     b from facets facing z (|n_z| > 1/2) and from facets facing the image plane disagree
     beyond their intervals. An imaging error is anisotropic (the PSF is 3x longer along z),
     so it biases the two groups differently; physics does not know the optical axis.
+
+Recorded but not a warning, because no image can decide it: ``radius_definition``, b with xi
+from the other meaning of the undeformed radius (the fitted sphere's radius, as the paper's
+reconstruction, or the radius of the ball with the reconstructed droplet's volume). A droplet
+that kept its volume (its free surface bulges as its faces flatten) and a sphere cut by its
+faces make the same image; their R differ by ~10-20 nm, which small overlaps feel (b moved by
+0.08 on stacks of both generators, measured). Which one is right is physics, not imaging:
+liquid droplets keep their volume.
 """
 
 from __future__ import annotations
@@ -176,6 +184,40 @@ def orientation_split(contacts, selected, fit_kw, min_contacts=30):
     out["difference"] = float(diff)
     out["sigmas"] = float(abs(diff) / max(np.hypot(*half) / 1.96, 1e-12))
     return out
+
+
+def radius_definition_split(contacts_other, selected_other, fit, definition, fit_kw):
+    """b and a with xi from the other meaning of the undeformed radius (``pipeline``'s
+    ``radius_definition``: the fitted sphere's radius or the volume-equivalent one).
+
+    Returns a dict (``definition``, ``other``, ``b_other``, ``a_other``, ``ci_b_other``,
+    ``difference`` = b_other - b, ``n_other``) or None when the other fit fails.
+    """
+    from . import StackError
+    from .fit import fit_power_law
+
+    if selected_other.sum() < 10:
+        return None
+    sc = contacts_other.area_cal_sigma_um2
+    try:
+        f = fit_power_law(
+            contacts_other.area_mea_um2[selected_other],
+            contacts_other.area_cal_um2[selected_other],
+            contacts_other.area_sigma_um2[selected_other],
+            sigma_area_cal_um2=None if sc is None else sc[selected_other],
+            **fit_kw,
+        )
+    except StackError:
+        return None
+    return dict(
+        definition=definition,
+        other="volume" if definition == "sphere" else "sphere",
+        b_other=f.area_exponent,
+        a_other=f.area_prefactor,
+        ci_b_other=list(f.ci_area_exponent),
+        difference=float(f.area_exponent - fit.area_exponent),
+        n_other=int(selected_other.sum()),
+    )
 
 
 def result_warnings(checks, thresholds=THRESHOLDS):

@@ -203,3 +203,43 @@ def overlapping_pairs(centres_um, radii_um):
     r1, r2 = r1[m], r2[m]
     order = np.lexsort((pairs[:, 1], pairs[:, 0]))
     return pairs[order], (2 * r1 * r2 / (r1 + r2))[order], xi[order]
+
+
+def volume_equivalent_radii(centres_um, radii_um):
+    """Radius of the undeformed ball with each reconstructed droplet's volume.
+
+    The droplet is its sphere cut by the radical planes of the spheres it overlaps (the
+    reconstruction's shape); its volume is 4/3 pi R^3 minus the caps beyond those planes
+    (caps of one droplet that overlap each other, at three-droplet junctions, are counted
+    twice: a second-order error in the overlaps). A liquid droplet keeps its volume when
+    pressed, so this, not the fitted sphere's radius, is the radius before deformation; the
+    fitted sphere follows the free surface, which bulges out as the faces flatten.
+
+    Parameters
+    ----------
+    centres_um : ndarray, shape (N, 3)
+    radii_um : ndarray, shape (N,)
+
+    Returns
+    -------
+    ndarray, shape (N,), micrometres
+        NaN where the caps add up to more than the sphere (a droplet buried in its neighbours:
+        no volume to speak of, and its contacts are left out).
+    """
+    c = np.asarray(centres_um, float)
+    r = np.asarray(radii_um, float)
+    pairs, _, _ = overlapping_pairs(c, r)
+    volume = 4 / 3 * np.pi * r**3
+    if len(pairs):
+        i, j = pairs[:, 0], pairs[:, 1]
+        d = np.linalg.norm(c[j] - c[i], axis=1)
+        # distance from each centre to the radical plane; the cap beyond it has height R - h
+        h_i = (d**2 + r[i] ** 2 - r[j] ** 2) / (2 * d)
+        h_j = d - h_i
+        for k, h in ((i, h_i), (j, h_j)):
+            t = np.clip(r[k] - h, 0, 2 * r[k])
+            np.subtract.at(volume, k, np.pi * t**2 * (3 * r[k] - t) / 3)
+    out = np.full(len(r), np.nan)
+    ok = volume > 0
+    out[ok] = np.cbrt(volume[ok] * 3 / (4 * np.pi))
+    return out

@@ -22,6 +22,7 @@ from .contacts import Contacts, measure_contacts
 from .detection import detect_droplets, estimate_grey_levels
 from .fit import fit_power_law
 from .lawfile import law_from_fit
+from .packing import volume_equivalent_radii
 from .reconstruction import render_facets, render_image_model
 
 #: facet model the areas are first measured with when the stack's calibration is estimated
@@ -42,6 +43,7 @@ DEFAULT_OPTIONS = dict(
     psf_sigma_um=None,
     area_estimator="matched",
     film="auto",
+    radius_definition="sphere",
     method="effective_variance",
     min_xi_um=0.05,
     deming_ratio=1.0,
@@ -84,6 +86,25 @@ class StackFit:
     calibration: dict = field(default_factory=dict)
     checks: dict = field(default_factory=dict)
     warnings: list = field(default_factory=list)
+
+
+#: what "undeformed radius" R means in xi = (R1 + R2 - d) / 2: the fitted sphere's radius (the
+#: paper's reconstruction), or the radius of the ball with the reconstructed droplet's volume
+RADIUS_DEFINITIONS = ("sphere", "volume")
+
+
+def _overlap_with_radii(contacts, centres, radii):
+    """``contacts`` with R, xi and A_cal = pi R xi recomputed from ``radii`` (same pairs)."""
+    out = dataclasses.replace(contacts)
+    if len(contacts.pairs) == 0:
+        return out
+    i, j = contacts.pairs[:, 0], contacts.pairs[:, 1]
+    d = np.linalg.norm(centres[j] - centres[i], axis=1)
+    with np.errstate(invalid="ignore"):  # NaN radii (no volume) give NaN xi: never selected
+        out.reduced_radius_um = 2 * radii[i] * radii[j] / (radii[i] + radii[j])
+    out.xi_um = (radii[i] + radii[j] - d) / 2
+    out.area_cal_um2 = np.pi * out.reduced_radius_um * out.xi_um
+    return out
 
 
 def _select(contacts, opt, extra=None):
@@ -528,6 +549,11 @@ def fit_stack(stack, progress=True, **options):
         raise StackError(f"{where}: change_tolerance={opt['change_tolerance']} must be in (0, 1]")
     if opt["film"] not in ("auto", "off"):
         raise StackError(f"{where}: film={opt['film']!r}; allowed ['auto', 'off']")
+    if opt["radius_definition"] not in RADIUS_DEFINITIONS:
+        raise StackError(
+            f"{where}: radius_definition={opt['radius_definition']!r}; allowed "
+            f"{list(RADIUS_DEFINITIONS)}"
+        )
     if opt["area_estimator"] not in AREA_ESTIMATORS:
         raise StackError(
             f"{where}: area_estimator={opt['area_estimator']!r}; allowed {list(AREA_ESTIMATORS)}"
@@ -638,6 +664,9 @@ def fit_stack(stack, progress=True, **options):
         film={"mode": opt["film"]},
         **{k: v for k, v in measure.items() if k != "film_mode"},
     )
+    if opt["radius_definition"] == "volume":
+        after = _overlap_with_radii(after, c1, volume_equivalent_radii(c1, r1))
+        before = _overlap_with_radii(before, c0, volume_equivalent_radii(c0, r0))
     sel_before = _select(before, opt)
     times["contacts_before_s"] = time.perf_counter() - t
     dr = np.abs(r1 - r0) / r0
@@ -702,6 +731,19 @@ def fit_stack(stack, progress=True, **options):
             fit_after.area_exponent - total,
             fit_after.area_exponent + total,
         ]
+    # the image cannot tell a volume-conserving droplet from a truncated sphere: what the law
+    # would be under the other meaning of "undeformed radius"
+    other = "volume" if opt["radius_definition"] == "sphere" else "sphere"
+    alt = _overlap_with_radii(
+        after, c1, volume_equivalent_radii(c1, r1) if other == "volume" else r1
+    )
+    checks["radius_definition"] = diagnostics.radius_definition_split(
+        alt,
+        _select(alt, opt, stable_pair),
+        fit_after,
+        opt["radius_definition"],
+        dict(fit_kw, n_bootstrap=min(fit_kw["n_bootstrap"], 300)),
+    )
     times["checks_s"] = time.perf_counter() - t
     fit_before = None
     if sel_before.sum() >= 5:

@@ -20,7 +20,6 @@ from scipy import ndimage
 
 from . import StackError
 
-
 #: point samples per axis of a cell that two spheres' surfaces cross (gap and rim of a contact)
 _PAIR_SAMPLES = 5
 

@@ -82,3 +82,32 @@ def test_analytic_blurred_sphere_agrees_with_exact_renderer():
     diff = analytic - exact
     assert np.sqrt(np.mean(diff**2)) < 0.3  # grey levels, for a contrast of 60
     assert np.abs(diff).max() < 2.0
+
+
+def test_volume_equivalent_radius_of_two_truncated_spheres():
+    # closed form: each sphere loses the cap beyond the radical plane, pi t^2 (3R - t) / 3
+    from emulsion_fit.packing import volume_equivalent_radii
+
+    R1, R2, d = 3.0, 2.5, 5.2
+    h1 = (d**2 + R1**2 - R2**2) / (2 * d)
+    caps = [lens_cap_volume(R1, h1), lens_cap_volume(R2, d - h1)]
+    got = volume_equivalent_radii(np.array([[0.0, 0.0, 0.0], [0.0, 0.0, d]]), np.array([R1, R2]))
+    for R, cap, r in zip((R1, R2), caps, got):
+        assert 4 / 3 * np.pi * r**3 == pytest.approx(4 / 3 * np.pi * R**3 - cap, rel=1e-12)
+
+
+def test_volume_equivalent_radius_recovers_undeformed_radii_of_the_phantom():
+    """The phantom's volume-conserving droplets are spheres of radius R' > R cut by their
+    Laguerre faces, R' solved so that the volume is 4/3 pi R^3. From the free-surface spheres
+    (the reconstruction's), the volume-equivalent radius gives back most of R' - R: measured
+    median R_vol - R = +5 nm where R' - R = +22 nm (droplets whole in a 20 um render; the
+    rounded edges and curved faces, which the truncated sphere lacks, make the rest)."""
+    from emulsion_fit.packing import volume_equivalent_radii
+    from emulsion_fit.phantom import render_phantom
+
+    _, truth, _ = render_phantom(box_length_um=20.0, seed=4, noise=False, supersample=1)
+    c, R, Rp = truth["centres_um"], truth["radii_um"], truth["sphere_radii_um"]
+    whole = truth["whole_in_render_grid"]
+    r_vol = volume_equivalent_radii(c, Rp)
+    assert np.median(np.abs(Rp - R)[whole]) > 0.01
+    assert np.median(np.abs(r_vol - R)[whole]) < 0.35 * np.median(np.abs(Rp - R)[whole])
