@@ -163,9 +163,10 @@ def _classify(n_edge, n_inside, owner, params, s2, width, vox):
                     dx = (ix + 0.5) * vox[2] - cx
                     r2 = dz * dz + dy * dy + dx * dx
                     r = math.sqrt(r2)
-                    sn = math.sqrt(
-                        (dz * dz * s2[0] + dy * dy * s2[1] + dx * dx * s2[2]) / max(r2, 1e-12)
-                    )
+                    if r2 > 1e-12:
+                        sn = math.sqrt((dz * dz * s2[0] + dy * dy * s2[1] + dx * dx * s2[2]) / r2)
+                    else:  # the voxel centre on the droplet's centre: no radial direction
+                        sn = math.sqrt((s2[0] + s2[1] + s2[2]) / 3)
                     u = (r - R) / sn
                     if u < -width:
                         n_inside[iz, iy, ix] += 1

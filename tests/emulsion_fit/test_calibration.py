@@ -10,6 +10,7 @@ from emulsion_fit import StackError
 from emulsion_fit.calibration import (
     NoiseModel,
     calibrate_facet_sheet,
+    edge_voxels,
     estimate_noise_model,
     estimate_psf,
 )
@@ -105,6 +106,18 @@ def test_psf_of_the_independent_generator():
         NoiseModel(0.0, 1.0, 0),
     )
     np.testing.assert_allclose(est.psf_sigma_um, (0.55, 0.15, 0.15), rtol=0.05)
+
+
+def test_edge_voxels_of_a_droplet_centred_on_a_voxel_centre():
+    """A detected centre exactly on a voxel centre has no radial direction there (it raised
+    ZeroDivisionError on a robustness stack); the shell is the same as one a hair away."""
+    stack = _spheres((0.5, 0.17, 0.17))
+    vox = np.asarray(stack.voxel_size_um)
+    on = (np.floor(CENTRES / vox) + 0.5) * vox
+    weight = np.ones(SHAPE, np.uint8)
+    flat, owner = edge_voxels(stack, on, RADII, weight, (0.5, 0.17, 0.17))
+    near, _ = edge_voxels(stack, on + 1e-7, RADII, weight, (0.5, 0.17, 0.17))
+    assert len(flat) > 0 and np.array_equal(flat, near)
 
 
 def test_psf_needs_droplets():
