@@ -44,7 +44,7 @@ def run_row(label, synth_kw, fit_kw, box_length_um, seed):
     t = time.perf_counter()
     from .synth import contact_geometry
 
-    c, r, p = truth["centres_um"], truth["radii_um"], truth["contacts"]
+    c, r, p = truth["centres_um"], truth["sphere_radii_um"], truth["contacts"]
     pts = contact_geometry(c[p[:, 0]], c[p[:, 1]], r[p[:, 0]], r[p[:, 1]])[0]
     inside = int(np.all((pts >= 0) & (pts < stack.extent_um), axis=1).sum())
     row = dict(configuration=label, plant_a=a0, plant_b=b0, contacts_in_image=inside)

@@ -57,6 +57,7 @@ def cmd_synth(args):
         read_noise_grey=args.read_noise_grey,
         facet_grey=args.facet_grey,
         facet_thickness_um=args.facet_thickness_um,
+        droplet_volume=args.droplet_volume,
         seed=args.seed,
     )
     attrs["command"] = " ".join(sys.argv)
@@ -64,7 +65,7 @@ def cmd_synth(args):
     from .synth import contact_geometry
 
     ext = stack.extent_um
-    c, r, p = truth["centres_um"], truth["radii_um"], truth["contacts"]
+    c, r, p = truth["centres_um"], truth["sphere_radii_um"], truth["contacts"]
     n_in = int(np.all((c >= 0) & (c < ext), axis=1).sum())
     pts = (
         contact_geometry(c[p[:, 0]], c[p[:, 1]], r[p[:, 0]], r[p[:, 1]])[0]
@@ -365,6 +366,13 @@ def build_parser():
     s.add_argument("--read-noise-grey", type=float, default=2.0)
     s.add_argument("--facet-grey", type=_positive("facet-grey"), default=210.0)
     s.add_argument("--facet-thickness-um", type=_positive("facet-thickness-um"), default=0.4)
+    s.add_argument(
+        "--droplet-volume",
+        choices=["conserved", "truncated"],
+        default="conserved",
+        help="conserved: each droplet keeps its undeformed ball's volume, its free surface "
+        "bulging (default); truncated: the undeformed sphere cut at its contacts",
+    )
     s.add_argument("--seed", type=int, default=0)
     s.set_defaults(func=cmd_synth)
 
@@ -420,10 +428,10 @@ def build_parser():
     f.add_argument(
         "--radius",
         choices=["sphere", "volume"],
-        default="sphere",
-        help="undeformed radius R in xi = (R1 + R2 - d) / 2: sphere: the fitted sphere's "
-        "(the paper's reconstruction; default); volume: the ball with the reconstructed "
-        "droplet's volume (liquid droplets keep theirs). fit reports b under the other too",
+        default="volume",
+        help="undeformed radius R in xi = (R1 + R2 - d) / 2: volume: the ball with the "
+        "reconstructed droplet's volume (liquid droplets keep theirs; default); sphere: the "
+        "fitted sphere's (the paper's reconstruction). fit reports b under the other too",
     )
     f.add_argument(
         "--area-estimator",

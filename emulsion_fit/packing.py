@@ -176,8 +176,15 @@ def window_copies(centres_um, radii_um, box_length_um, margin_um):
     )
 
 
-def overlapping_pairs(centres_um, radii_um):
+def overlapping_pairs(centres_um, radii_um, box_length_um=None):
     """Pairs (i < j) of spheres that overlap, with reduced radius and half overlap.
+
+    Parameters
+    ----------
+    centres_um : ndarray, shape (N, 3)
+    radii_um : ndarray, shape (N,)
+    box_length_um : float, optional
+        Periodic cube side (minimum-image separations); open space if omitted.
 
     Returns
     -------
@@ -190,12 +197,17 @@ def overlapping_pairs(centres_um, radii_um):
     n = len(radii_um)
     if n < 2:
         return np.zeros((0, 2), int), np.zeros(0), np.zeros(0)
-    t = cKDTree(centres_um)
+    c = np.asarray(centres_um, float)
+    if box_length_um is None:
+        t = cKDTree(c)
+    else:
+        c = np.mod(c, box_length_um)
+        t = cKDTree(c, boxsize=box_length_um)
     pairs = t.query_pairs(2 * radii_um.max(), output_type="ndarray")
     if pairs.size == 0:
         return np.zeros((0, 2), int), np.zeros(0), np.zeros(0)
     pairs = np.sort(pairs, axis=1)
-    d = np.linalg.norm(centres_um[pairs[:, 1]] - centres_um[pairs[:, 0]], axis=1)
+    d = _separations(c, pairs, box_length_um)
     r1, r2 = radii_um[pairs[:, 0]], radii_um[pairs[:, 1]]
     xi = (r1 + r2 - d) / 2
     m = xi > 0
@@ -205,20 +217,57 @@ def overlapping_pairs(centres_um, radii_um):
     return pairs[order], (2 * r1 * r2 / (r1 + r2))[order], xi[order]
 
 
-def volume_equivalent_radii(centres_um, radii_um):
+def _separations(centres_um, pairs, box_length_um=None):
+    dv = centres_um[pairs[:, 1]] - centres_um[pairs[:, 0]]
+    if box_length_um is not None:
+        dv -= box_length_um * np.rint(dv / box_length_um)
+    return np.linalg.norm(dv, axis=1)
+
+
+def lens_cap_volume(r, h):
+    """Volume of the cap of a sphere of radius r beyond a plane at distance h from its centre."""
+    t = np.clip(r - h, 0, 2 * r)
+    return np.pi * t**2 * (3 * r - t) / 3
+
+
+def truncated_volumes(centres_um, radii_um, box_length_um=None):
+    """Volume of each sphere cut by the radical planes of the spheres it overlaps (um^3).
+
+    That is the reconstruction's droplet shape: 4/3 pi R^3 minus the caps beyond those planes,
+    in closed form. Caps of one droplet that overlap each other, at three-droplet junctions,
+    are counted twice: a second-order error in the overlaps. Can be <= 0 for a sphere buried
+    in its neighbours.
+    """
+    c = np.asarray(centres_um, float)
+    r = np.asarray(radii_um, float)
+    pairs, _, _ = overlapping_pairs(c, r, box_length_um)
+    volume = 4 / 3 * np.pi * r**3
+    if len(pairs):
+        i, j = pairs[:, 0], pairs[:, 1]
+        d = _separations(c, pairs, box_length_um)
+        # distance from each centre to the radical plane; the cap beyond it has height R - h
+        h_i = (d**2 + r[i] ** 2 - r[j] ** 2) / (2 * d)
+        h_j = d - h_i
+        np.subtract.at(volume, i, lens_cap_volume(r[i], h_i))
+        np.subtract.at(volume, j, lens_cap_volume(r[j], h_j))
+    return volume
+
+
+def volume_equivalent_radii(centres_um, radii_um, box_length_um=None):
     """Radius of the undeformed ball with each reconstructed droplet's volume.
 
-    The droplet is its sphere cut by the radical planes of the spheres it overlaps (the
-    reconstruction's shape); its volume is 4/3 pi R^3 minus the caps beyond those planes
-    (caps of one droplet that overlap each other, at three-droplet junctions, are counted
-    twice: a second-order error in the overlaps). A liquid droplet keeps its volume when
-    pressed, so this, not the fitted sphere's radius, is the radius before deformation; the
-    fitted sphere follows the free surface, which bulges out as the faces flatten.
+    The droplet is its sphere cut by the radical planes of the spheres it overlaps
+    (:func:`truncated_volumes`). A liquid droplet keeps its volume when pressed, so this, not
+    the fitted sphere's radius, is the radius before deformation; the fitted sphere follows
+    the free surface, which bulges out as the faces flatten.
 
     Parameters
     ----------
     centres_um : ndarray, shape (N, 3)
     radii_um : ndarray, shape (N,)
+        Radii of the spheres the droplets are cut from.
+    box_length_um : float, optional
+        Periodic cube side; open space if omitted.
 
     Returns
     -------
@@ -226,20 +275,48 @@ def volume_equivalent_radii(centres_um, radii_um):
         NaN where the caps add up to more than the sphere (a droplet buried in its neighbours:
         no volume to speak of, and its contacts are left out).
     """
-    c = np.asarray(centres_um, float)
-    r = np.asarray(radii_um, float)
-    pairs, _, _ = overlapping_pairs(c, r)
-    volume = 4 / 3 * np.pi * r**3
-    if len(pairs):
-        i, j = pairs[:, 0], pairs[:, 1]
-        d = np.linalg.norm(c[j] - c[i], axis=1)
-        # distance from each centre to the radical plane; the cap beyond it has height R - h
-        h_i = (d**2 + r[i] ** 2 - r[j] ** 2) / (2 * d)
-        h_j = d - h_i
-        for k, h in ((i, h_i), (j, h_j)):
-            t = np.clip(r[k] - h, 0, 2 * r[k])
-            np.subtract.at(volume, k, np.pi * t**2 * (3 * r[k] - t) / 3)
-    out = np.full(len(r), np.nan)
+    volume = truncated_volumes(centres_um, radii_um, box_length_um)
+    out = np.full(len(volume), np.nan)
     ok = volume > 0
     out[ok] = np.cbrt(volume[ok] * 3 / (4 * np.pi))
     return out
+
+
+def volume_conserving_radii(centres_um, radii_um, box_length_um=None, tolerance_um=1e-7):
+    """Sphere radii R' whose truncated spheres hold the volumes of the undeformed balls.
+
+    The inverse of :func:`volume_equivalent_radii`: a droplet of undeformed radius R pressed
+    by its neighbours keeps 4/3 pi R^3, so its free surface bulges to R' > R. Solved by the
+    fixed point R' <- R' + (R - R_vol(R')), which converges because R_vol grows with R' at a
+    rate between 0 and 1 (the free surface's share of the sphere).
+
+    Parameters
+    ----------
+    centres_um : ndarray, shape (N, 3)
+    radii_um : ndarray, shape (N,)
+        Undeformed radii R.
+    box_length_um : float, optional
+        Periodic cube side; open space if omitted.
+    tolerance_um : float
+        Largest |R_vol(R') - R| accepted.
+
+    Returns
+    -------
+    ndarray, shape (N,), micrometres
+    """
+    r = np.asarray(radii_um, float)
+    rp = r.copy()
+    for _ in range(200):
+        rv = volume_equivalent_radii(centres_um, rp, box_length_um)
+        if not np.all(np.isfinite(rv)):
+            raise ValueError(
+                "volume_conserving_radii: a droplet is buried in its neighbours "
+                f"({int(np.sum(~np.isfinite(rv)))} of {len(r)}); lower the volume fraction"
+            )
+        step = r - rv
+        rp = rp + step
+        if np.max(np.abs(step)) < tolerance_um:
+            return rp
+    raise ValueError(
+        f"volume_conserving_radii: no convergence (largest step {np.max(np.abs(step)):.2e} um)"
+    )

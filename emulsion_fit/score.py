@@ -54,7 +54,8 @@ def score(results, truth, extent_um):
     -------
     dict
     """
-    tc, tr = truth["centres_um"], truth["radii_um"]
+    # fitted spheres are compared with the drawn ones (older stacks drew the undeformed R)
+    tc, tr = truth["centres_um"], truth.get("sphere_radii_um", truth["radii_um"])
     inside = np.all((tc >= 0) & (tc < extent_um), axis=1)
     out = {}
     for stage in ("initial", "annealed"):

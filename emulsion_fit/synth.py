@@ -2,19 +2,23 @@
 
 Geometry. A relaxed polydisperse packing (``packing.make_packing``) in a periodic cube is
 imaged through the window [0, L)^3, so droplets at the faces are cut by the border exactly as
-in a confocal stack of a larger sample. Each droplet is its undeformed sphere (radius R_i)
-truncated by the radical plane of every contact; the union of the truncated spheres is the
-union of the spheres, and each droplet's volume falls short of 4/3 pi R_i^3 only by its lens
-caps (recorded as ``truth/volume_ratio``, typically 0.97-0.995).
+in a confocal stack of a larger sample. The packing's radii R_i are the undeformed radii. With
+``droplet_volume="conserved"`` (default) each droplet is drawn as the sphere of radius
+R'_i >= R_i cut by the radical plane of every contact, R'_i chosen so that the cut sphere holds
+4/3 pi R_i^3 (``packing.volume_conserving_radii``): a liquid droplet keeps its volume, so its
+free surface bulges as its faces flatten (R' - R is 10-70 nm at phi = 0.80). With
+``"truncated"`` R' = R and the droplet loses its lens caps (``truth/volume_ratio``,
+typically 0.97-0.995); the paper's sphere reconstruction is exact for those.
+``truth/radii_um`` holds R, ``truth/sphere_radii_um`` R'.
 
-Plant. For each contact with R = 2 R1 R2/(R1 + R2) and half overlap xi, A_cal = pi R xi
-(paper Eq. 6) and the facet area is set to
+Plant. For each contact with R = 2 R1 R2/(R1 + R2) and half overlap xi = (R1 + R2 - d)/2,
+both from the undeformed radii, A_cal = pi R xi (paper Eq. 6) and the facet area is set to
 
     A_true = (A_cal / (a * eps))^(1/b),    ln eps ~ Normal(0, scatter),
 
 so that A_cal = a A_true^b eps (Eq. 7 with multiplicative scatter). The facet is a bright
 disc of area A_true and thickness ``facet_thickness_um`` centred on the contact axis in the
-radical plane. Physical consistency: the disc must fit inside the sphere-sphere intersection
+radical plane of the drawn spheres. Physical consistency: the disc must fit inside the sphere-sphere intersection
 circle, area A_geo = pi r_c^2 ~ 2 pi R xi = 2 A_cal; for the paper's plant A_true < A_geo for
 any A_cal above 1e-4 um^2, and facets that would exceed 0.95 A_geo are clipped there (counted
 in ``truth.attrs['n_facets_clipped']``).
@@ -31,7 +35,13 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from . import StackError, __version__
-from .packing import make_packing, overlapping_pairs, window_copies
+from .packing import (
+    make_packing,
+    overlapping_pairs,
+    truncated_volumes,
+    volume_conserving_radii,
+    window_copies,
+)
 from .reconstruction import render_image_model
 from .stack_io import Stack
 
@@ -52,8 +62,13 @@ DEFAULTS = dict(
     photons_per_grey=4.0,
     read_noise_grey=2.0,
     supersample=2,
+    droplet_volume="conserved",
     seed=0,
 )
+
+#: ``droplet_volume`` choices: drawn spheres inflated to keep each droplet's volume, or the
+#: undeformed spheres cut by the radical planes (the generator of package versions <= 0.1).
+DROPLET_VOLUMES = ("conserved", "truncated")
 
 
 def contact_geometry(c1, c2, r1, r2):
@@ -77,12 +92,6 @@ def contact_geometry(c1, c2, r1, r2):
     h1 = (d**2 + r1**2 - r2**2) / (2 * np.maximum(d, 1e-12))
     rc2 = r1**2 - h1**2
     return c1 + h1[:, None] * n, n, np.sqrt(np.clip(rc2, 0, None))
-
-
-def lens_cap_volume(r, h):
-    """Volume of the cap of a sphere of radius r beyond a plane at distance h from its centre."""
-    t = np.clip(r - h, 0, 2 * r)
-    return np.pi * t**2 * (3 * r - t) / 3
 
 
 def plant_areas(reduced_radius_um, xi_um, area_prefactor, area_exponent, area_scatter, rng):
@@ -130,6 +139,11 @@ def synthesize(centres_um=None, radii_um=None, shape=None, **options):
         raise StackError(f"synth: area_exponent={b} outside [0.3, 2.0]")
     if opt["area_prefactor"] <= 0:
         raise StackError(f"synth: area_prefactor={opt['area_prefactor']} must be > 0")
+    if opt["droplet_volume"] not in DROPLET_VOLUMES:
+        raise StackError(
+            f"synth: droplet_volume={opt['droplet_volume']!r}; allowed {list(DROPLET_VOLUMES)}"
+        )
+    conserved = opt["droplet_volume"] == "conserved"
     voxel = np.asarray(opt["voxel_size_um"], float)
     psf = np.asarray(opt["psf_sigma_um"], float)
     rng = np.random.default_rng(opt["seed"])
@@ -145,7 +159,11 @@ def synthesize(centres_um=None, radii_um=None, shape=None, **options):
         )
         shape = tuple(int(round(L / d)) for d in voxel)
         margin = 4 * psf.max() + 2 * voxel.max()
-        centres, radii, source, _ = window_copies(pc, pr, L, margin)
+        spr = volume_conserving_radii(pc, pr, L) if conserved else pr
+        centres, sphere_radii, source, _ = window_copies(pc, spr, L, margin)
+        radii = pr[source]
+        # on the periodic packing: a copy at the window's edge has neighbours outside it
+        volume = truncated_volumes(pc, spr, L)[source]
         # the same physical contact seen through two periodic copies gets the same scatter
         n_src = len(pr)
         tree = cKDTree(pc, boxsize=L)
@@ -164,6 +182,8 @@ def synthesize(centres_um=None, radii_um=None, shape=None, **options):
     else:
         centres = np.asarray(centres_um, float).reshape(-1, 3)
         radii = np.asarray(radii_um, float).reshape(-1)
+        sphere_radii = volume_conserving_radii(centres, radii) if conserved else radii
+        volume = truncated_volumes(centres, sphere_radii)
         source = np.arange(len(radii))
         n_src = len(radii)
         eps_lookup = None
@@ -186,35 +206,25 @@ def synthesize(centres_um=None, radii_um=None, shape=None, **options):
         )
     area_cal = np.pi * reduced * xi
     area_true = (area_cal / (opt["area_prefactor"] * eps)) ** (1.0 / b)
-    points, normals, rc = (
-        contact_geometry(
-            centres[pairs[:, 0]], centres[pairs[:, 1]], radii[pairs[:, 0]], radii[pairs[:, 1]]
+    if len(pairs):
+        pi, pj = pairs[:, 0], pairs[:, 1]
+        points, normals, rc = contact_geometry(
+            centres[pi], centres[pj], sphere_radii[pi], sphere_radii[pj]
         )
-        if len(pairs)
-        else (np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0))
-    )
+    else:
+        points, normals, rc = np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0)
     area_geo = np.pi * rc**2
     clipped = area_true > 0.95 * area_geo
     area_true = np.where(clipped, 0.95 * area_geo, area_true)
     facet_r = np.sqrt(area_true / np.pi)
-
-    # droplet volume after truncation by the radical planes (lens caps removed)
-    vol = 4 / 3 * np.pi * radii**3
-    if len(pairs):
-        d = np.linalg.norm(centres[pairs[:, 1]] - centres[pairs[:, 0]], axis=1)
-        h1 = (d**2 + radii[pairs[:, 0]] ** 2 - radii[pairs[:, 1]] ** 2) / (2 * d)
-        cap1 = lens_cap_volume(radii[pairs[:, 0]], h1)
-        cap2 = lens_cap_volume(radii[pairs[:, 1]], d - h1)
-        np.subtract.at(vol, pairs[:, 0], cap1)
-        np.subtract.at(vol, pairs[:, 1], cap2)
-    volume_ratio = vol / (4 / 3 * np.pi * radii**3)
+    volume_ratio = volume / (4 / 3 * np.pi * radii**3)
 
     clean = render_image_model(
         shape,
         voxel,
         psf,
         centres,
-        radii,
+        sphere_radii,
         opt["background_grey"],
         opt["droplet_grey"],
         opt["facet_grey"],
@@ -240,6 +250,7 @@ def synthesize(centres_um=None, radii_um=None, shape=None, **options):
     truth = dict(
         centres_um=centres,
         radii_um=radii,
+        sphere_radii_um=sphere_radii,
         source_index=source,
         contacts=pairs.astype(np.int64),
         reduced_radius_um=reduced,
@@ -255,6 +266,7 @@ def synthesize(centres_um=None, radii_um=None, shape=None, **options):
             area_exponent=b,
             area_scatter=float(opt["area_scatter"]),
             n_facets_clipped=int(clipped.sum()),
+            droplet_volume=opt["droplet_volume"],
             facet_thickness_um=float(opt["facet_thickness_um"]),
             facet_grey=float(opt["facet_grey"]),
             droplet_grey=float(opt["droplet_grey"]),

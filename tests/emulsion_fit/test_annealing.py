@@ -11,7 +11,7 @@ def test_annealing_decreases_cost_and_recovers_perturbed_droplets(small_pair_sta
     stack, truth = small_pair_stack
     rng = np.random.default_rng(0)
     c0 = truth["centres_um"] + rng.normal(0, 0.15, truth["centres_um"].shape)
-    r0 = truth["radii_um"] * (1 + rng.normal(0, 0.03, truth["radii_um"].shape))
+    r0 = truth["sphere_radii_um"] * (1 + rng.normal(0, 0.03, truth["sphere_radii_um"].shape))
     levels = estimate_grey_levels(stack)
     res = anneal(stack, c0, r0, levels, n_sweeps=40, progress=False, seed=1)
     h = res.cost_history
@@ -19,7 +19,7 @@ def test_annealing_decreases_cost_and_recovers_perturbed_droplets(small_pair_sta
     # mostly downhill: no level-refit step raises the cost by more than 1 %
     assert np.all(np.diff(h) < 0.01 * h[0])
     dc = np.linalg.norm(res.centres_um - truth["centres_um"], axis=1)
-    dr = res.radii_um - truth["radii_um"]
+    dr = res.radii_um - truth["sphere_radii_um"]
     # from 0.26 um (centres) and 0.10 um (radii) rms at the start
     assert np.sqrt(np.mean(dc**2)) < 0.05
     assert np.sqrt(np.mean(dr**2)) < 0.03
@@ -28,25 +28,28 @@ def test_annealing_decreases_cost_and_recovers_perturbed_droplets(small_pair_sta
 
 
 def test_exact_polish_reaches_nanometre_level_overlaps(small_pair_stack):
-    # reference: true half overlaps xi of the planted contacts
+    # reference: the half overlaps of the drawn spheres (the sphere model's own xi)
     stack, truth = small_pair_stack
     levels = estimate_grey_levels(stack)
     rng = np.random.default_rng(3)
     c0 = truth["centres_um"] + rng.normal(0, 0.05, truth["centres_um"].shape)
-    r0 = truth["radii_um"] + rng.normal(0, 0.03, truth["radii_um"].shape)
+    r0 = truth["sphere_radii_um"] + rng.normal(0, 0.03, truth["sphere_radii_um"].shape)
     res = anneal(stack, c0, r0, levels, n_sweeps=20, progress=False)
     c1, r1, hist = polish_exact(stack, res.centres_um, res.radii_um, res.weight, n_iterations=3)
     assert hist[-1] <= hist[0]
     p = truth["contacts"]
-    xi = (r1[p[:, 0]] + r1[p[:, 1]] - np.linalg.norm(c1[p[:, 0]] - c1[p[:, 1]], axis=1)) / 2
-    assert np.max(np.abs(xi - truth["xi_um"])) < 0.02
+    c, r = truth["centres_um"], truth["sphere_radii_um"]
+    d = np.linalg.norm(c1[p[:, 0]] - c1[p[:, 1]], axis=1)
+    xi = (r1[p[:, 0]] + r1[p[:, 1]] - d) / 2
+    xi_true = (r[p[:, 0]] + r[p[:, 1]] - np.linalg.norm(c[p[:, 0]] - c[p[:, 1]], axis=1)) / 2
+    assert np.max(np.abs(xi - xi_true)) < 0.02
 
 
 def test_cost_is_lowest_at_truth_along_each_parameter(small_pair_stack):
     # the cost function itself: moving one droplet off its true position raises it
     stack, truth = small_pair_stack
     levels = estimate_grey_levels(stack)
-    c, r = truth["centres_um"].copy(), truth["radii_um"].copy()
+    c, r = truth["centres_um"].copy(), truth["sphere_radii_um"].copy()
     base = image_cost(stack, c, r, levels)
     for axis in range(3):
         cc = c.copy()

@@ -18,7 +18,7 @@ def test_detects_touching_droplets_with_sub_voxel_centres(small_pair_stack):
     dist, j = cKDTree(truth["centres_um"]).query(d.centres_um)
     assert sorted(j) == list(range(len(truth["radii_um"])))
     assert np.max(dist) < 0.3
-    assert np.max(np.abs(d.radii_um - truth["radii_um"][j])) < 0.2
+    assert np.max(np.abs(d.radii_um - truth["sphere_radii_um"][j])) < 0.2
 
 
 def test_constant_image_is_refused():

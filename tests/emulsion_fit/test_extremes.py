@@ -60,7 +60,13 @@ def test_saturated_facets_are_flagged_and_left_out(small_pair_stack):
     assert (stack.image == 255).any()
     lv = estimate_grey_levels(stack)
     con, _, _ = _measure(
-        stack, truth["centres_um"], truth["radii_um"], weight_map(stack, lv), lv.noise, 900.0, 0.4
+        stack,
+        truth["centres_um"],
+        truth["sphere_radii_um"],
+        weight_map(stack, lv),
+        lv.noise,
+        900.0,
+        0.4,
     )
     assert con.saturated.any()
     sel = _select(con, dict(DEFAULT_OPTIONS, min_xi_um=0.0))
@@ -79,7 +85,7 @@ def test_droplets_cut_by_border_are_detected_and_their_edge_contacts_dropped():
     con = measure_contacts(
         stack,
         truth["centres_um"],
-        truth["radii_um"],
+        truth["sphere_radii_um"],
         np.zeros(stack.shape, np.float32),
         1.0,
         48.0,

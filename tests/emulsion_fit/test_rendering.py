@@ -6,7 +6,8 @@ import pytest
 
 from emulsion_fit.annealing import model_image
 from emulsion_fit.reconstruction import facet_weight, render_image_model, sphere_occupancy
-from emulsion_fit.synth import contact_geometry, lens_cap_volume
+from emulsion_fit.packing import lens_cap_volume
+from emulsion_fit.synth import contact_geometry
 
 VOXEL = (0.4, 0.2, 0.2)
 PSF = (0.5, 0.17, 0.17)
