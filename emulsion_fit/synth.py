@@ -18,10 +18,10 @@ both from the undeformed radii, A_cal = pi R xi (paper Eq. 6) and the facet area
 
 so that A_cal = a A_true^b eps (Eq. 7 with multiplicative scatter). The facet is a bright
 disc of area A_true and thickness ``facet_thickness_um`` centred on the contact axis in the
-radical plane of the drawn spheres. Physical consistency: the disc must fit inside the sphere-sphere intersection
-circle, area A_geo = pi r_c^2 ~ 2 pi R xi = 2 A_cal; for the paper's plant A_true < A_geo for
-any A_cal above 1e-4 um^2, and facets that would exceed 0.95 A_geo are clipped there (counted
-in ``truth.attrs['n_facets_clipped']``).
+radical plane of the drawn spheres. Physical consistency: the disc must fit inside their
+intersection circle, area A_geo = pi r_c^2 >= 2 pi R xi = 2 A_cal; for the paper's plant
+A_true < A_geo for any A_cal above 1e-4 um^2, and facets that would exceed 0.95 A_geo are
+clipped there (counted in ``truth.attrs['n_facets_clipped']``).
 
 Imaging. Grey levels: background 30, droplets 90, facets 210 (paper, Sec. II B), a Gaussian
 PSF with per-axis sigma, voxel averaging (2x supersampling), Poisson photon noise with

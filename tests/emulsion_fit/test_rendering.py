@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 
 from emulsion_fit.annealing import model_image
-from emulsion_fit.reconstruction import facet_weight, render_image_model, sphere_occupancy
 from emulsion_fit.packing import lens_cap_volume
+from emulsion_fit.reconstruction import facet_weight, render_image_model, sphere_occupancy
 from emulsion_fit.synth import contact_geometry
 
 VOXEL = (0.4, 0.2, 0.2)
@@ -112,3 +112,46 @@ def test_volume_equivalent_radius_recovers_undeformed_radii_of_the_phantom():
     r_vol = volume_equivalent_radii(c, Rp)
     assert np.median(np.abs(Rp - R)[whole]) > 0.01
     assert np.median(np.abs(r_vol - R)[whole]) < 0.35 * np.median(np.abs(Rp - R)[whole])
+
+
+def test_volume_conserving_radii_give_each_cut_sphere_its_undeformed_volume():
+    # closed form for a pair: 4/3 pi R'^3 minus the cap beyond the radical plane = 4/3 pi R^3
+    from emulsion_fit.packing import volume_conserving_radii
+
+    R = np.array([3.0, 2.5])
+    d = 5.2
+    Rp = volume_conserving_radii(np.array([[0.0, 0.0, 0.0], [0.0, 0.0, d]]), R)
+    assert np.all(Rp > R)
+    h1 = (d**2 + Rp[0] ** 2 - Rp[1] ** 2) / (2 * d)
+    kept = 4 / 3 * np.pi * Rp**3 - np.array(
+        [lens_cap_volume(Rp[0], h1), lens_cap_volume(Rp[1], d - h1)]
+    )
+    np.testing.assert_allclose(kept, 4 / 3 * np.pi * R**3, rtol=1e-6)
+
+
+def test_volume_conserving_radii_are_periodic_and_shift_invariant():
+    # a dense periodic packing moved across the faces of its box keeps every R'
+    from emulsion_fit.packing import make_packing, volume_conserving_radii, volume_equivalent_radii
+
+    L = 20.0
+    c, r, _ = make_packing(L, 0.80, 3.4, 0.1, seed=2)
+    Rp = volume_conserving_radii(c, r, L)
+    Rp_shifted = volume_conserving_radii(c + np.array([7.3, -11.1, 19.9]), r, L)
+    np.testing.assert_allclose(Rp_shifted, Rp, atol=1e-9)
+    np.testing.assert_allclose(volume_equivalent_radii(c, Rp, L), r, atol=1e-6)
+    # 10-70 nm of bulge at phi = 0.80 (module docstring of synth)
+    assert 0.005 < np.min(Rp - r) and np.max(Rp - r) < 0.1
+
+
+def test_synth_draws_inflated_spheres_and_plants_with_the_undeformed_radii():
+    from emulsion_fit.synth import synthesize
+
+    c = np.array([[5.0, 6.0, 5.0], [5.0, 6.0, 11.4]])
+    r = np.array([3.4, 3.3])
+    for volume, inflated in (("conserved", True), ("truncated", False)):
+        _, truth, _ = synthesize(c, r, shape=(25, 60, 85), droplet_volume=volume, seed=0)
+        assert np.all(truth["radii_um"] == r)
+        assert np.all(truth["sphere_radii_um"] > r) == inflated
+        d = np.linalg.norm(c[1] - c[0])
+        assert truth["xi_um"][0] == pytest.approx((r.sum() - d) / 2, rel=1e-12)
+        assert np.all(np.abs(truth["volume_ratio"] - 1) < 1e-6) == inflated
