@@ -1,5 +1,5 @@
 """Command line: ``dem run``, ``dem study``, ``dem analyze``, ``dem measure``, ``dem export``,
-``dem plot``, ``dem bench``, ``dem demo``.
+``dem export-lammps``, ``dem plot``, ``dem bench``, ``dem demo``.
 
 Errors in inputs print one line naming the file, the field and the allowed range, and
 exit with status 2; a blow-up exits with status 3 after saving the last good state.
@@ -45,6 +45,10 @@ def cmd_run(args):
     from .protocol import BlowUp, Run
     from .scene import load_scene
 
+    if args.engine == "lammps":
+        return _run_on_lammps(args)
+    if args.ranks != 1:
+        raise UsageError(f"dem run --ranks {args.ranks}: MPI ranks are for --engine lammps")
     if args.resume:
         run = io.resume(args.resume, threads=args.threads)
         out = Path(args.resume)
@@ -75,6 +79,51 @@ def cmd_run(args):
     return 0
 
 
+def _run_on_lammps(args):
+    """``dem run SCENE -o OUT.h5 --engine lammps``: the deck of ``dem export-lammps``, run
+    by LAMMPS, read back into our run file (dem/peers/lammps_engine.py, docs/lammps.md)."""
+    from .peers.lammps_engine import LammpsRunError, run_scene
+    from .scene import load_scene
+
+    if args.resume or not args.scene or not args.output:
+        raise UsageError(
+            "dem run --engine lammps takes SCENE.toml -o OUT.h5 (run it again to resume "
+            "from the deck's last checkpoint in OUT.h5.lammps/)"
+        )
+    scene = load_scene(args.scene)
+
+    def say(line):
+        if not args.quiet:
+            print(f"dem run: {line}", file=sys.stderr)
+
+    try:
+        run = run_scene(scene, args.output, ranks=args.ranks, progress=say)
+    except LammpsRunError as err:
+        raise UsageError(str(err)) from None
+    summary = run.summary()
+    summary.update(
+        status=run.status,
+        relaxation_drift=run.drift,
+        output=str(args.output),
+        engine=f"LAMMPS {run.annotations['lammps_version']}",
+        wall_s=float(run.annotations["lammps_wall_s"]),
+    )
+    print(_format_summary(summary) if not args.json else _dumps(summary))
+    return 0
+
+
+def cmd_export_lammps(args):
+    from .peers.lammps_engine import export_deck
+    from .scene import load_scene
+
+    deck = export_deck(load_scene(args.scene), args.output)
+    for name in sorted(p.name for p in deck.directory.iterdir()):
+        print(deck.directory / name)
+    for note in deck.notes:
+        print(f"note: {note}")
+    return 0
+
+
 def _format_summary(s):
     drift = s["relaxation_drift"]
     drift = (
@@ -96,6 +145,8 @@ def _format_summary(s):
         lines.append(
             f"  plastic contacts     {100 * s['fraction_plastic_contacts']:.1f} % (Sigma = 1)"
         )
+    if "engine" in s:
+        lines.append(f"  engine               {s['engine']}, {s['wall_s']:.1f} s")
     lines.append(f"  output               {s['output']}")
     return "\n".join(lines)
 
@@ -305,9 +356,24 @@ def main(argv=None):
     p.add_argument(
         "--threads", type=int, default=None, help="threads (default: the scene's [run] threads)"
     )
+    p.add_argument(
+        "--engine",
+        choices=("dem", "lammps"),
+        default="dem",
+        help="dem (default) or lammps: the deck of dem export-lammps, run by lmp, read back "
+        "into the run file (docs/lammps.md)",
+    )
+    p.add_argument("--ranks", type=int, default=1, help="MPI ranks for --engine lammps")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_run)
+
+    p = sub.add_parser(
+        "export-lammps", help="write a LAMMPS deck (units si) that runs a scene's protocol"
+    )
+    p.add_argument("scene", help="scene file (TOML)")
+    p.add_argument("-o", "--output", required=True, help="directory for in.lammps and data.lmp")
+    p.set_defaults(func=cmd_export_lammps)
 
     p = sub.add_parser("measure", help="measure a packing file")
     p.add_argument(

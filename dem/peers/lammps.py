@@ -53,6 +53,7 @@ __all__ = [
     "write_power_table",
     "power_table_grid",
     "hertz_mindlin_lammps_coefficients",
+    "granular_pair_coeff",
     "run_lammps",
 ]
 
@@ -266,6 +267,37 @@ def hertz_mindlin_lammps_coefficients(
     return kn, kt, mu
 
 
+def granular_pair_coeff(shear_modulus: float, poisson_ratio: float, friction: float) -> str:
+    """``pair_coeff`` of ``pair_style granular`` for the project's Hertz-Mindlin law.
+
+    Parameters
+    ----------
+    shear_modulus, poisson_ratio, friction : float
+        G (Pa), nu and mu as in :func:`hertz_mindlin_lammps_coefficients` (``math.inf``
+        maps to ``LAMMPS_MAX_XMU``); mu = 0 is frictionless.
+
+    Returns
+    -------
+    str
+        ``pair_coeff * * hertz kn 0 tangential mindlin/force kt 0 xmu damping viscoelastic``
+        (``tangential linear_nohistory 0 0`` when mu = 0), all damping zero.
+
+    Notes
+    -----
+    pair granular's ``hertz`` is F_n = kn delta sqrt(delta Reff), as gran/hertz/history.
+    ``mindlin/force`` stores the elastic tangential force and adds -kt a du each step
+    (a = sqrt(delta Reff) = sqrt(R xi)), capped at xmu F_n: the incremental Mindlin spring
+    of paper Eq. 2 that our engine integrates. gran/hertz/history instead stores the slip u
+    and returns kt a u, which rescales the whole stored force whenever the overlap changes.
+    """
+    kn, kt, xmu = hertz_mindlin_lammps_coefficients(shear_modulus, poisson_ratio, friction)
+    if xmu > 0.0:
+        tangential = f"tangential mindlin/force {kt!r} 0.0 {xmu!r}"
+    else:
+        tangential = "tangential linear_nohistory 0.0 0.0"
+    return f"pair_coeff * * hertz {kn!r} 0.0 {tangential} damping viscoelastic"
+
+
 def power_table_grid(radius: float, n_points: int, max_overlap: float) -> np.ndarray:
     """Centre distances of the ``pair_style table`` grid (uniform in r^2).
 
@@ -403,6 +435,7 @@ def run_lammps(
     skin: float | None = None,
     exe: str | None = None,
     timeout: float | None = None,
+    pair_style: str = "gran/hertz/history",
     **law_params,
 ) -> dict:
     """Run a constant-volume NVE simulation of a periodic sphere packing in LAMMPS.
@@ -452,6 +485,10 @@ def run_lammps(
         LAMMPS executable; default :func:`find_lammps`.
     timeout : float, optional
         Wall-clock limit for the LAMMPS process, s.
+    pair_style : {"gran/hertz/history", "granular"}, optional
+        For ``"hertz_mindlin"``: the classic style (the benches' and cross-checks'), or
+        ``pair_style granular`` with :func:`granular_pair_coeff`, the style of the decks
+        ``dem export-lammps`` writes.
     **law_params
         Parameters of ``law`` (see above).
 
@@ -516,15 +553,20 @@ def run_lammps(
         "neigh_modify delay 0 every 1 check yes",
     ]
     if law == "hertz_mindlin":
-        kn, kt, xmu = hertz_mindlin_lammps_coefficients(
-            take("shear_modulus"), take("poisson_ratio"), take("friction")
-        )
-        physics = [
-            "comm_modify vel yes",
-            f"pair_style gran/hertz/history {kn!r} {kt!r} 0.0 0.0 {xmu!r} 0",
-            "pair_coeff * *",
-            "fix integrate all nve/sphere",
-        ]
+        material = (take("shear_modulus"), take("poisson_ratio"), take("friction"))
+        kn, kt, xmu = hertz_mindlin_lammps_coefficients(*material)
+        if pair_style == "gran/hertz/history":
+            pair = [
+                f"pair_style gran/hertz/history {kn!r} {kt!r} 0.0 0.0 {xmu!r} 0",
+                "pair_coeff * *",
+            ]
+        elif pair_style == "granular":
+            pair = ["pair_style granular", granular_pair_coeff(*material)]
+        else:
+            raise ValueError(
+                f"pair_style {pair_style!r}: expected 'gran/hertz/history' or 'granular'"
+            )
+        physics = ["comm_modify vel yes", *pair, "fix integrate all nve/sphere"]
         table = None
     elif law == "power":
         k = float(take("prefactor"))
