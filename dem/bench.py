@@ -5,6 +5,9 @@ once by the engine itself and cached; each law then settles from it and runs wit
 time step rule as a scene.
 With ``lammps=True`` the LAMMPS peer runs the same packing, time step and step count in the
 same process, so the ratio is measured side by side.
+
+:func:`scene_bench` times a whole scene instead (compression and relaxation), on our engine
+and on LAMMPS through the deck of ``dem export-lammps``, at each thread / rank count.
 """
 
 from __future__ import annotations
@@ -36,6 +39,20 @@ BENCH_PHI = 0.65
 SETTLE_STEPS = 2000
 # unbalanced force ratio of the minimised packing
 EQUILIBRIUM_TOLERANCE = 1e-6
+
+
+def cpu_model() -> str:
+    """The processor's model name (``/proc/cpuinfo``), printed beside every bench: the same
+    bench gave 1.66x LAMMPS on one 2-core host and 1.41x on another of the same kind."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    import platform
+
+    return platform.processor() or "unknown"
 
 
 def cache_dir() -> Path:
@@ -126,7 +143,7 @@ def run_bench(
     if lammps:
         for case, entry in zip(cases, results):
             entry["lammps"] = _lammps_side(case, steps, entry, repeat)
-    out = {"n_particles": n, "threads": counts[0], "results": results}
+    out = {"n_particles": n, "threads": counts[0], "cpu_model": cpu_model(), "results": results}
     first = {}
     for e in results:
         first.setdefault(e["law"], e)
@@ -265,4 +282,90 @@ def _lammps_side(case, steps, entry, repeat):
         "lammps_version": res.get("lammps_version"),
         "pair_style": "gran/hertz/history" if name == "hertz_mindlin" else "table",
         "dem_over_lammps": entry["particle_steps_per_s"] / res["particle_steps_per_s"],
+    }
+
+
+def scene_bench(scene_path, counts=(1, 2), lammps=True, workdir=None):
+    """Particle-steps per second of a scene's whole protocol on both engines.
+
+    Parameters
+    ----------
+    scene_path : path-like
+        A scene file.
+    counts : sequence of int
+        Threads of our engine, and MPI ranks of LAMMPS (``mpirun -np``), one row each.
+    lammps : bool
+        Also run LAMMPS (the deck of ``dem export-lammps``); skipped with a note when lmp
+        is missing.
+    workdir : path-like, optional
+        Where the decks run (default: a temporary directory).
+
+    Returns
+    -------
+    dict
+        ``cpu_model``, ``n_particles`` and ``rows``: per engine and count, the steps run
+        (each engine stops its relaxation by its own test, so the counts differ), the wall
+        time (s) and particle-steps/s. Our wall time excludes the set-up (the gas, the
+        first neighbour list, loading the compiled kernels); LAMMPS' is the whole process
+        (start, checkpoints, final dumps) and ``loop_s`` its time inside ``run`` commands.
+    """
+    import tempfile
+
+    from .peers import lammps as peer
+    from .peers.lammps_engine import _read_dump_items, export_deck, run_deck
+    from .protocol import Run
+    from .scene import load_scene
+
+    scene = load_scene(scene_path)
+    n = scene.particles.count
+    rows, note = [], None
+    tmp = tempfile.TemporaryDirectory(prefix="jamming-bench-") if workdir is None else None
+    root = Path(tmp.name if tmp else workdir)
+    try:
+        for count in counts:
+            Run.start(scene, threads=count).engine.advance(1)  # load the compiled kernels
+            run = Run.start(scene, threads=count)
+            start = time.perf_counter()
+            status = run.execute(progress=False)
+            wall = time.perf_counter() - start
+            rows.append(
+                {
+                    "engine": "dem",
+                    "count": count,
+                    "steps": run.state.step,
+                    "status": status,
+                    "wall_s": wall,
+                    "particle_steps_per_s": n * run.state.step / wall,
+                    "pressure_Pa": run.summary()["pressure_Pa"],
+                }
+            )
+            if not lammps:
+                continue
+            if peer.find_lammps() is None:
+                note = "lmp not found (apt-get install -y lammps, or set JAMMING_LAMMPS)"
+                continue
+            deck = export_deck(scene, root / f"ranks{count}")
+            record = run_deck(deck.directory, ranks=count)
+            steps = _read_dump_items(deck.directory / "final.dump", "ATOMS")[0]
+            rows.append(
+                {
+                    "engine": f"LAMMPS {record['lammps_version']}",
+                    "count": count,
+                    "steps": steps,
+                    "status": record["status"],
+                    "wall_s": record["wall_s"],
+                    "loop_s": record["loop_s"],
+                    "particle_steps_per_s": n * steps / record["wall_s"],
+                    "particle_steps_per_s_in_loop": n * steps / record["loop_s"],
+                }
+            )
+    finally:
+        if tmp is not None:
+            tmp.cleanup()
+    return {
+        "cpu_model": cpu_model(),
+        "scene": str(scene_path),
+        "n_particles": n,
+        "rows": rows,
+        "note": note,
     }

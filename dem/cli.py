@@ -186,6 +186,8 @@ def cmd_bench(args):
 
     if args.sweep:
         return _sweep(args)
+    if args.scene:
+        return _scene_bench(args)
     if args.repeat < 1:
         raise UsageError(f"dem bench --repeat {args.repeat}: must be at least 1")
     names = BENCH_LAWS if args.law == "all" else (args.law,)
@@ -198,7 +200,8 @@ def cmd_bench(args):
         return 0
     print(
         f"dem bench: N = {res['n_particles']}, phi = {res['results'][0]['phi']:.3f}, "
-        f"{res['results'][0]['steps']} steps, best of {args.repeat} runs on each side"
+        f"{res['results'][0]['steps']} steps, best of {args.repeat} runs on each side; "
+        f"CPU {res['cpu_model']}"
     )
     print(
         f"  {'law':20s} {'threads':>7s} {'particle-steps/s':>17s} {'vs HM':>6s} {'Z':>5s} "
@@ -214,6 +217,31 @@ def cmd_bench(args):
             f"{nbytes:10.0f} {peer.get('particle_steps_per_s', nan):17.3e} "
             f"{peer.get('dem_over_lammps', nan):10.2f}"
         )
+    return 0
+
+
+def _scene_bench(args):
+    from .bench import scene_bench
+
+    counts = tuple(int(t) for t in args.threads.split(",")) if args.threads != "0" else (1, 2)
+    res = scene_bench(args.scene, counts, lammps=args.lammps)
+    if args.json:
+        print(_dumps(res))
+        return 0
+    print(f"dem bench --scene {res['scene']}: N = {res['n_particles']}; CPU {res['cpu_model']}")
+    print(
+        f"  {'engine':30s} {'threads/ranks':>13s} {'steps':>8s} {'wall s':>8s} "
+        f"{'particle-steps/s':>17s} {'(in run loops)':>15s}  status"
+    )
+    for r in res["rows"]:
+        loop = r.get("particle_steps_per_s_in_loop")
+        print(
+            f"  {r['engine']:30s} {r['count']:13d} {r['steps']:8d} {r['wall_s']:8.2f} "
+            f"{r['particle_steps_per_s']:17.3e} {'' if loop is None else f'{loop:.3e}':>15s}  "
+            f"{r['status']}"
+        )
+    if res["note"]:
+        print(f"  note: {res['note']}")
     return 0
 
 
@@ -430,6 +458,11 @@ def main(argv=None):
         "--lammps",
         action="store_true",
         help="time LAMMPS on the same packing, as many MPI ranks as threads",
+    )
+    p.add_argument(
+        "--scene",
+        help="time this scene's whole protocol instead, on dem at each --threads count "
+        "(default 1,2) and, with --lammps, on LAMMPS with as many MPI ranks",
     )
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_bench)

@@ -215,3 +215,9 @@ def test_relaxation_checks_the_scene_tolerances(beads):
     assert f"$(v_unbalanced_force_ratio) < {rx.unbalanced_force_tolerance!r}" in text
     assert f"variable relax_left equal {deck.n_compress_steps + rx.max_steps}-step" in text
     assert PAPER_LAW_FILE.exists()  # the emulsion tests above read it
+
+
+def test_ranks_belong_to_the_lammps_engine(tmp_path, capsys):
+    path = write_scene(tmp_path, scene_text("hertz_mindlin", count=150))
+    assert main(["run", str(path), "-o", str(tmp_path / "o.h5"), "--ranks", "2"]) == 2
+    assert "--engine lammps" in capsys.readouterr().err

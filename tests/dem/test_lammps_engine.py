@@ -299,3 +299,29 @@ def _write(tmp_path, text):
     path = Path(tmp_path) / "scene.toml"
     path.write_text(text)
     return path
+
+
+def test_scene_bench_times_both_engines_and_names_the_cpu(tmp_path, capsys):
+    from dem.bench import cpu_model
+
+    path = _write(
+        tmp_path,
+        scene_text(
+            "hertz_mindlin",
+            count=150,
+            target_phi=0.66,
+            rate=2e-3,
+            max_steps=2000,
+            window=1000,
+            sample=100,
+            checkpoint=1000,
+        ),
+    )
+    assert main(["bench", "--scene", str(path), "--lammps", "--threads", "1", "--json"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert res["cpu_model"] == cpu_model() and res["cpu_model"]
+    dem_row, lammps_row = res["rows"]
+    assert dem_row["engine"] == "dem" and lammps_row["engine"].startswith("LAMMPS")
+    for row in (dem_row, lammps_row):
+        assert row["count"] == 1 and row["particle_steps_per_s"] > 0
+        assert row["particle_steps_per_s"] == pytest.approx(150 * row["steps"] / row["wall_s"])
