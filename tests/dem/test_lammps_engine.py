@@ -147,6 +147,44 @@ def test_compress_and_relax_gives_our_pressure_and_coordination(beads, capsys):
     assert theirs["n_floaters"] <= 3
 
 
+@pytest.mark.parametrize("law", ["emulsion", "linear"])
+def test_frictionless_droplets_agree_as_well_as_two_of_our_packings(law, tmp_path):
+    """The monodisperse emulsion as LAMMPS' table, and the polydisperse linear law as Hooke
+    damped by Langevin's drag at T = 0, both for the same steps (a tolerance no run meets).
+    Frictionless packings still creep at the end of the budget and the runs part ways:
+    measured |dP| / P of 1.0-1.8 % (emulsion) and 0.2-3.0 % (linear) over seeds 11-12,
+    where two seeds of our own engine differ by 1.5-2 %; bound 6 %, Z within 0.3."""
+    text = scene_text(
+        law,
+        count=200,
+        target_phi=0.75,
+        rate=2e-3,
+        max_steps=6000,
+        window=1000,
+        sample=100,
+        checkpoint=2000,
+        tolerance=1e-12,
+        seed=11,
+    )
+    if law == "emulsion":
+        text = text.replace("polydispersity = 0.1", "polydispersity = 0.0")
+    scene = load_scene(_write(tmp_path, text))
+    ours = Run.start(scene, threads=1)
+    ours.execute(progress=False)
+    from dem.peers.lammps_engine import run_scene
+
+    theirs = run_scene(scene, tmp_path / "lammps.h5")
+    assert theirs.state.step == ours.state.step
+    expected = "pair_style table" if law == "emulsion" else "fix damping all langevin 0.0 0.0"
+    assert expected in theirs.annotations["lammps_deck"]
+    a, b = ours.summary(), theirs.summary()
+    assert b["pressure_Pa"] == pytest.approx(a["pressure_Pa"], rel=0.06)
+    assert abs(b["coordination_number"] - a["coordination_number"]) < 0.3
+    if law == "emulsion":
+        error = json.loads(theirs.annotations["lammps_table_error_json"])
+        assert error["max_relative_error_xi_ge_1e-3R"] < 1e-6
+
+
 def test_the_run_file_records_the_engine_and_reads_like_ours(beads):
     scene_path, ours, output = beads
     with h5py.File(output) as f:
