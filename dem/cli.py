@@ -1,5 +1,5 @@
 """Command line: ``dem run``, ``dem study``, ``dem analyze``, ``dem measure``, ``dem export``,
-``dem export-lammps``, ``dem plot``, ``dem bench``, ``dem demo``.
+``dem export-lammps``, ``dem plot``, ``dem bench``, ``dem plan``, ``dem demo``.
 
 Errors in inputs print one line naming the file, the field and the allowed range, and
 exit with status 2; a blow-up exits with status 3 after saving the last good state.
@@ -347,6 +347,28 @@ def cmd_study(args):
     return 0
 
 
+def cmd_plan(args):
+    """The forecast of a run or a study before it runs (dem.plan)."""
+    from .plan import format_plan, load_plan_input, plan_scene, plan_study
+    from .scene import Scene
+
+    if args.threads is not None and args.threads < 0:
+        raise UsageError(f"dem plan --threads {args.threads}: must be 0 (all cores) or more")
+    if args.workers is not None and args.workers < 1:
+        raise UsageError(f"dem plan --workers {args.workers}: must be at least 1")
+    what = load_plan_input(args.file)
+    if isinstance(what, Scene):
+        if args.workers is not None:
+            raise UsageError("dem plan --workers applies to a study file, not to a scene")
+        plan = plan_scene(what, threads=args.threads, recalibrate=args.recalibrate)
+    else:
+        if args.threads is not None:
+            raise UsageError("dem plan --threads applies to a scene; a study's runs use theirs")
+        plan = plan_study(what, workers=args.workers, recalibrate=args.recalibrate)
+    print(_dumps(plan) if args.json else format_plan(plan))
+    return 0
+
+
 def cmd_analyze(args):
     from .analysis.report import analyze
 
@@ -480,6 +502,18 @@ def main(argv=None):
     )
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_study)
+
+    p = sub.add_parser(
+        "plan", help="forecast a scene's or a study's model, steps, memory and wall time"
+    )
+    p.add_argument("file", help="scene or study file (TOML)")
+    p.add_argument("--threads", type=int, help="threads of the run (default: the scene's)")
+    p.add_argument("--workers", type=int, help="a study's worker processes (default: all cores)")
+    p.add_argument(
+        "--recalibrate", action="store_true", help="measure this machine's rates anew (seconds)"
+    )
+    p.add_argument("--json", action="store_true", help="print the forecast as one JSON object")
+    p.set_defaults(func=cmd_plan)
 
     p = sub.add_parser("analyze", help="fits, Table I, micromechanics, figures and report")
     p.add_argument("study_dir", help="a study directory written by dem study")
