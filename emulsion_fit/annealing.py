@@ -82,20 +82,35 @@ def _bbox(cz, cy, cx, reach, vox, shape, lo, hi):
         hi[a] = min(shape[a], int(math.ceil((c[a] + reach) / vox[a] + 0.5)) + 1)
 
 
-@numba.njit(cache=True)
+@numba.njit(parallel=True, cache=True)
 def _add_spheres(S, params, s2, vox, sign):
+    """S += sign * occ of every droplet. Parallel over z planes, droplets in index order within
+    each, so that the sums do not depend on the number of threads."""
     shape = S.shape
-    lo = np.empty(3, np.int64)
-    hi = np.empty(3, np.int64)
+    n = params.shape[0]
+    lo = np.empty((n, 3), np.int64)
+    hi = np.empty((n, 3), np.int64)
     smax = math.sqrt(max(s2[0], max(s2[1], s2[2])))
-    for i in range(params.shape[0]):
-        cz, cy, cx, R = params[i, 0], params[i, 1], params[i, 2], params[i, 3]
-        _bbox(cz, cy, cx, R + CUT * smax, vox, shape, lo, hi)
-        for iz in range(lo[0], hi[0]):
+    for i in range(n):
+        _bbox(
+            params[i, 0],
+            params[i, 1],
+            params[i, 2],
+            params[i, 3] + CUT * smax,
+            vox,
+            shape,
+            lo[i],
+            hi[i],
+        )
+    for iz in numba.prange(shape[0]):
+        for i in range(n):
+            if iz < lo[i, 0] or iz >= hi[i, 0]:
+                continue
+            cz, cy, cx, R = params[i, 0], params[i, 1], params[i, 2], params[i, 3]
             dz = (iz + 0.5) * vox[0] - cz
-            for iy in range(lo[1], hi[1]):
+            for iy in range(lo[i, 1], hi[i, 1]):
                 dy = (iy + 0.5) * vox[1] - cy
-                for ix in range(lo[2], hi[2]):
+                for ix in range(lo[i, 2], hi[i, 2]):
                     dx = (ix + 0.5) * vox[2] - cx
                     S[iz, iy, ix] += sign * _occ(dz, dy, dx, R, s2[0], s2[1], s2[2])
 
@@ -513,16 +528,17 @@ def radius_bias_um(voxel_size_um, psf_sigma_um, radius_um=3.4):
     return float(-p[1] / (2 * p[0])) if p[0] > 0 else 0.0
 
 
-@numba.njit(cache=True)
+@numba.njit(parallel=True, cache=True)
 def _normal_equations(S, resid, weight, params, s2, vox, contrast, JTJ, JTr):
-    """Per droplet: J^T W J and J^T W r, J = d model / d(z, y, x, R) of the clipped-sum model."""
+    """Per droplet: J^T W J and J^T W r, J = d model / d(z, y, x, R) of the clipped-sum model.
+    Droplets in parallel (each writes only its own rows)."""
     shape = S.shape
-    lo = np.empty(3, np.int64)
-    hi = np.empty(3, np.int64)
     smax = math.sqrt(max(s2[0], max(s2[1], s2[2])))
     h = 1e-3
-    g = np.empty(4)
-    for i in range(params.shape[0]):
+    for i in numba.prange(params.shape[0]):
+        lo = np.empty(3, np.int64)
+        hi = np.empty(3, np.int64)
+        g = np.empty(4)
         cz, cy, cx, R = params[i, 0], params[i, 1], params[i, 2], params[i, 3]
         _bbox(cz, cy, cx, R + CUT * smax + h, vox, shape, lo, hi)
         for iz in range(lo[0], hi[0]):

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import numba
 import numpy as np
-from scipy import ndimage
 
 from . import StackError
 
@@ -25,6 +24,20 @@ _PAIR_SAMPLES = 5
 
 
 @numba.njit(cache=True)
+def _cell_ranges(centres, reach, pad, origin, h, dims):
+    """Index range [lo, hi) per axis a of the cells within reach[i] + pad[a] of each centre."""
+    n = centres.shape[0]
+    lo = np.empty((n, 3), np.int64)
+    hi = np.empty((n, 3), np.int64)
+    for i in range(n):
+        for a in range(3):
+            r = reach[i] + pad[a]
+            lo[i, a] = max(0, int(np.floor((centres[i, a] - r - origin[a]) / h[a])))
+            hi[i, a] = min(dims[a], int(np.ceil((centres[i, a] + r - origin[a]) / h[a])) + 1)
+    return lo, hi
+
+
+@numba.njit(parallel=True, cache=True)
 def _union_occupancy(occ, owner, centres, radii, origin, h):
     """Partial-volume occupancy of the union of spheres.
 
@@ -34,25 +47,22 @@ def _union_occupancy(occ, owner, centres, radii, origin, h):
     the two partial volumes alone leaves a dark seam between nearly touching droplets that a
     facet estimator reads as a bright facet (~0.03 um^2 per contact, measured against a
     point-sampled renderer), and their sum double-counts the rim of a deep contact.
-    ``owner`` holds the sphere of a cell's first partial volume (-1: none).
+    ``owner`` holds the sphere of a cell's first partial volume (-1: none). The z planes run
+    in parallel, each visiting the spheres in index order: the result does not depend on the
+    number of threads.
     """
     nz, ny, nx = occ.shape
     m = _PAIR_SAMPLES
-    for i in range(radii.shape[0]):
-        R = radii[i]
-        lo = np.empty(3, np.int64)
-        hi = np.empty(3, np.int64)
-        dims = (nz, ny, nx)
-        for a in range(3):
-            lo[a] = max(0, int(np.floor((centres[i, a] - R - 2 * h[a] - origin[a]) / h[a])))
-            hi[a] = min(
-                dims[a], int(np.ceil((centres[i, a] + R + 2 * h[a] - origin[a]) / h[a])) + 1
-            )
-        for iz in range(lo[0], hi[0]):
+    lo, hi = _cell_ranges(centres, radii, 2 * h, origin, h, (nz, ny, nx))
+    for iz in numba.prange(nz):
+        for i in range(radii.shape[0]):
+            if iz < lo[i, 0] or iz >= hi[i, 0]:
+                continue
+            R = radii[i]
             dz = origin[0] + (iz + 0.5) * h[0] - centres[i, 0]
-            for iy in range(lo[1], hi[1]):
+            for iy in range(lo[i, 1], hi[i, 1]):
                 dy = origin[1] + (iy + 0.5) * h[1] - centres[i, 1]
-                for ix in range(lo[2], hi[2]):
+                for ix in range(lo[i, 2], hi[i, 2]):
                     if occ[iz, iy, ix] >= 1.0:
                         continue
                     dx = origin[2] + (ix + 0.5) * h[2] - centres[i, 2]
@@ -92,30 +102,27 @@ def _union_occupancy(occ, owner, centres, radii, origin, h):
                     occ[iz, iy, ix] = max(occ[iz, iy, ix], inside / (m * m * m))
 
 
-@numba.njit(cache=True)
+@numba.njit(parallel=True, cache=True)
 def _facet_weights(fw, points, normals, facet_radii, thickness, origin, h, sums):
     """Partial-volume weight of thin discs (centre p, unit normal n, radius r_f, thickness t);
-    sums[i] gets the summed weight of disc i."""
+    sums[i] gets the summed weight of disc i. Parallel over z planes, discs in index order
+    within each (the result does not depend on the number of threads)."""
     nz, ny, nx = fw.shape
-    dims = (nz, ny, nx)
     half_t = thickness / 2
-    for i in range(facet_radii.shape[0]):
-        rf = facet_radii[i]
-        if rf <= 0:
-            continue
-        n0, n1, n2 = normals[i, 0], normals[i, 1], normals[i, 2]
-        wn = abs(n0) * h[0] + abs(n1) * h[1] + abs(n2) * h[2]
-        reach = rf + half_t + 2 * (h[0] + h[1] + h[2])
-        lo = np.empty(3, np.int64)
-        hi = np.empty(3, np.int64)
-        for a in range(3):
-            lo[a] = max(0, int(np.floor((points[i, a] - reach - origin[a]) / h[a])))
-            hi[a] = min(dims[a], int(np.ceil((points[i, a] + reach - origin[a]) / h[a])) + 1)
-        for iz in range(lo[0], hi[0]):
+    reach = facet_radii + half_t + 2 * (h[0] + h[1] + h[2])
+    lo, hi = _cell_ranges(points, reach, np.zeros(3), origin, h, (nz, ny, nx))
+    plane_sums = np.zeros((nz, facet_radii.shape[0]))
+    for iz in numba.prange(nz):
+        for i in range(facet_radii.shape[0]):
+            rf = facet_radii[i]
+            if rf <= 0 or iz < lo[i, 0] or iz >= hi[i, 0]:
+                continue
+            n0, n1, n2 = normals[i, 0], normals[i, 1], normals[i, 2]
+            wn = abs(n0) * h[0] + abs(n1) * h[1] + abs(n2) * h[2]
             dz = origin[0] + (iz + 0.5) * h[0] - points[i, 0]
-            for iy in range(lo[1], hi[1]):
+            for iy in range(lo[i, 1], hi[i, 1]):
                 dy = origin[1] + (iy + 0.5) * h[1] - points[i, 1]
-                for ix in range(lo[2], hi[2]):
+                for ix in range(lo[i, 2], hi[i, 2]):
                     dx = origin[2] + (ix + 0.5) * h[2] - points[i, 2]
                     s = dz * n0 + dy * n1 + dx * n2
                     # overlap of the voxel's extent [s - wn/2, s + wn/2] along n with the slab
@@ -132,9 +139,12 @@ def _facet_weights(fw, points, normals, facet_radii, thickness, origin, h, sums)
                         wr = h[2]
                     w_radial = min(1.0, max(0.0, 0.5 - (rho - rf) / wr))
                     w = w_normal * w_radial
-                    sums[i] += w
+                    plane_sums[iz, i] += w
                     if w > fw[iz, iy, ix]:
                         fw[iz, iy, ix] = w
+    for iz in range(nz):
+        for i in range(facet_radii.shape[0]):
+            sums[i] += plane_sums[iz, i]
 
 
 def _fine_grid(shape, voxel_size_um, psf_sigma_um, supersample):
@@ -266,16 +276,82 @@ def render_image_model(
         )
         obj += (facet_grey - droplet_grey) * fw
         del fw
-    sigma_fine = np.asarray(psf_sigma_um, float) / h
-    obj = ndimage.gaussian_filter(obj, sigma_fine, mode="nearest", truncate=4.0)
-    ss = int(supersample)
-    if ss > 1:
-        nz, ny, nx = (s // ss for s in fine_shape)
-        obj = obj.reshape(nz, ss, ny, ss, nx, ss).mean(axis=(1, 3, 5))
+    obj = _blur_and_bin(obj, np.asarray(psf_sigma_um, float) / h, int(supersample))
     pz, py, px = pad_vox
     return np.ascontiguousarray(
         obj[pz : pz + shape[0], py : py + shape[1], px : px + shape[2]], dtype=np.float32
     )
+
+
+@numba.njit(parallel=True, cache=True)
+def _blur_bin_middle(src, dst, weights, first, step):
+    """dst[a, m, b] = sum_k weights[k] src[a, clamp(step m + first + k), b]: a 1-D filter
+    along the middle axis with every ``step``-th output kept (edges repeat the last cell)."""
+    n_outer, n_in, n_inner = src.shape
+    n_out = dst.shape[1]
+    for index in numba.prange(n_outer * n_out):
+        a = index // n_out
+        m = index % n_out
+        for k in range(weights.size):
+            i = min(max(step * m + first + k, 0), n_in - 1)
+            w = np.float32(weights[k])
+            for b in range(n_inner):
+                dst[a, m, b] += w * src[a, i, b]
+
+
+@numba.njit(parallel=True, cache=True)
+def _blur_bin_last(src, dst, weights, first, step):
+    """As :func:`_blur_bin_middle` along the last axis of a 2-D array (rows in parallel)."""
+    n_rows, n_in = src.shape
+    n_out = dst.shape[1]
+    for row in numba.prange(n_rows):
+        for m in range(n_out):
+            acc = np.float32(0.0)
+            for k in range(weights.size):
+                i = min(max(step * m + first + k, 0), n_in - 1)
+                acc += np.float32(weights[k]) * src[row, i]
+            dst[row, m] = acc
+
+
+def _binned_gaussian(sigma_cells, supersample, truncate=4.0):
+    """Weights of a sampled Gaussian (radius ``int(truncate sigma + 1/2)`` cells, normalised,
+    as ``scipy.ndimage.gaussian_filter1d``) followed by the mean over ``supersample`` cells,
+    and the offset of its first tap."""
+    radius = int(truncate * sigma_cells + 0.5)
+    x = np.arange(-radius, radius + 1)
+    g = np.exp(-0.5 * (x / sigma_cells) ** 2)
+    g /= g.sum()
+    w = np.zeros(g.size + supersample - 1)
+    for s in range(supersample):
+        w[s : s + g.size] += g / supersample
+    return w, -radius
+
+
+def _blur_and_bin(fine, sigma_cells, supersample):
+    """Gaussian blur (``sigma_cells`` per axis, in fine cells) of a fine grid, then the mean
+    over supersample^3 blocks. Both are separable, so each axis is filtered with the Gaussian
+    and the box in one pass that keeps every ``supersample``-th cell: the later passes run on
+    1/ss and 1/ss^2 of the cells, on all cores (the blur is most of a render's cost)."""
+    out = np.ascontiguousarray(fine, np.float32)
+    ss = int(supersample)
+    for axis in range(3):
+        w, first = _binned_gaussian(float(sigma_cells[axis]), ss)
+        shape = out.shape
+        n = shape[axis] // ss
+        binned = np.zeros(shape[:axis] + (n,) + shape[axis + 1 :], np.float32)
+        if axis < 2:
+            outer, inner = int(np.prod(shape[:axis])), int(np.prod(shape[axis + 1 :]))
+            _blur_bin_middle(
+                out.reshape(outer, shape[axis], inner),
+                binned.reshape(outer, n, inner),
+                w,
+                first,
+                ss,
+            )
+        else:
+            _blur_bin_last(out.reshape(-1, shape[2]), binned.reshape(-1, n), w, first, ss)
+        out = binned
+    return out
 
 
 def render_facets(shape, voxel_size_um, psf_sigma_um, points_um, normals, areas_um2, thickness_um):
