@@ -336,6 +336,27 @@ def _checkpoint():
     ]
 
 
+def _run(steps) -> list[str]:
+    """Deck lines of one ``run``, with the neighbour lists made anew at its setup.
+
+    LAMMPS 2021 rebuilds an occasional list (compute contact/atom, pair/local) only if it
+    is older than the last reneighbouring. Built at the last step of one run, it is reused
+    at the setup of the next at the same step, after the setup has rebuilt the ghost
+    atoms and sorted the atoms: its indices then point at other atoms (measured: 12
+    contacts counted for 179 after a compression block), until the next reneighbouring.
+    A compute that asks for a list of its own, defined at one run and deleted at the next
+    (and never evaluated), changes the set of requests, so that every init creates all
+    lists anew. (Changing ``neigh_modify one`` instead crashed fix neigh/history, whose
+    pages are sized by it.)
+    """
+    return [
+        'if "${list_toggle} == 0" then "compute list_refresh all coord/atom cutoff 1e-12" '
+        'else "uncompute list_refresh"',
+        "variable list_toggle equal $(1-v_list_toggle)",
+        f"run {steps}",
+    ]
+
+
 def _at_least(expression: str, floor) -> str:
     """LAMMPS formula for max(expression, floor): LAMMPS 2021 has no two-argument max()."""
     return f"(({expression})>{floor})*({expression})+(({expression})<={floor})*{floor}"
@@ -343,6 +364,133 @@ def _at_least(expression: str, floor) -> str:
 
 def _lammps_number(x: float) -> str:
     return "1e300" if math.isinf(x) else repr(float(x))
+
+
+def _damping_lines(scene: Scene, state, t) -> tuple[list[str], str]:
+    """Deck lines for the damping force -gamma m v of ``dem/_kernels/integrate.py``, and
+    the note on its discretisation."""
+    gamma = t.damping_rate_per_s
+    if gamma == 0.0:
+        lines = ["# no damping: [integrator] damping = 0"]
+    elif _monodisperse(scene):
+        # -gamma m v with one mass for all: fix viscous' coefficient is gamma m (kg/s)
+        mass = float(state.mass[0])
+        lines = [
+            f"# damping -gamma m v: gamma = {gamma!r} 1/s, m = {mass!r} kg",
+            f"fix damping all viscous {gamma * mass!r}",
+        ]
+    else:
+        # fix viscous' coefficient is one per atom type, not per mass; Langevin's drag is
+        # -m v / damp for every atom, and at T = 0 its random force is exactly zero
+        lines = [
+            f"# damping -gamma m v, gamma = {gamma!r} 1/s, as Langevin's drag -m v / damp at "
+            "T = 0 (no random force)",
+            f"fix damping all langevin 0.0 0.0 {1.0 / gamma!r} {LANGEVIN_SEED}",
+        ]
+    note = (
+        "damping: LAMMPS applies -gamma m v at the half-step velocity, v(t+dt) = "
+        "v_half (1 - gamma dt/2) + dt/2 F/m; our engine uses the implicit form v(t+dt) = "
+        f"(v_half + dt/2 F/m) / (1 + gamma dt/2): the same to O((gamma dt)^2) = "
+        f"{(gamma * t.time_step_s) ** 2:.1e} per step"
+    )
+    return lines, note
+
+
+def _measurement_lines(mean_radius: float) -> list[str]:
+    """Computes and variables of one row of series.txt (``SERIES_COLUMNS``) and of the
+    relaxation test: the contact pressure, kinetic energies, contacts, floaters and the
+    unbalanced force and torque ratios (over the mean normal force: LAMMPS' pair/local
+    gives a contact's normal force, not its total)."""
+    return [
+        "# measurements (docs/lammps.md)",
+        "compute pressure_virial all pressure NULL virial",
+        "compute translational_ke all ke",
+        "compute rotational_ke all erotate/sphere",
+        "compute contacts all contact/atom",
+        "compute torque all property/atom tqx tqy tqz",
+        "compute normal_force all pair/local force cutoff radius",
+        "compute normal_force_sum all reduce sum c_normal_force",
+        "variable touching atom c_contacts>0",
+        "variable net_force atom sqrt(fx*fx+fy*fy+fz*fz)*v_touching",
+        "variable net_torque atom "
+        "sqrt(c_torque[1]*c_torque[1]+c_torque[2]*c_torque[2]+c_torque[3]*c_torque[3])"
+        "*v_touching",
+        "compute sums all reduce sum c_contacts v_touching v_net_force v_net_torque",
+        "variable n_contacts equal c_sums[1]/2",
+        "variable n_floaters equal count(all)-c_sums[2]",
+        # counts of 0 and forces of 0 give ratios of 0, not a division by zero
+        f"variable mean_normal_force equal c_normal_force_sum/({_at_least('v_n_contacts', 1)})",
+        "variable unbalanced_force_ratio equal "
+        f"c_sums[3]/({_at_least('c_sums[2]', 1)})/({_at_least('v_mean_normal_force', 1e-300)})",
+        f"variable unbalanced_torque_ratio equal c_sums[4]/({_at_least('c_sums[2]', 1)})/"
+        f"({_at_least('v_mean_normal_force', 1e-300)})/{mean_radius!r}",
+    ]
+
+
+def _final_state_lines(frictional: bool, print_row: str) -> list[str]:
+    """Deck lines that write the final state our reader takes: every atom (17 digits) and,
+    with friction, the elastic tangential force of every touching pair."""
+    lines = [
+        f"dump final all custom 1 {FINAL_DUMP} id radius x y z vx vy vz omegax omegay omegaz "
+        "fx fy fz tqx tqy tqz",
+        'dump_modify final sort id format float "%.17g"',
+    ]
+    if frictional:
+        # the elastic tangential force on atom 1 of each touching pair (pair granular's
+        # single(): svector[0..2] = fs), beside the IDs of the pair
+        lines += [
+            "compute pair_ids all property/local patom1 patom2 cutoff radius",
+            "compute pair_tangential all pair/local p1 p2 p3 cutoff radius",
+            f"dump contacts all local 1 {CONTACTS_DUMP} index c_pair_ids[1] c_pair_ids[2] "
+            "c_pair_tangential[1] c_pair_tangential[2] c_pair_tangential[3]",
+            'dump_modify contacts format float "%.17g"',
+        ]
+    lines += [
+        # the dumps write at the setup of run 0, which also evaluates the computes again
+        # (a checkpoint's init leaves them stale); its setup recomputes the forces at the
+        # same positions and leaves the tangential history as it is
+        *_run(0),
+        print_row,
+        "undump final",
+        *(["undump contacts"] if frictional else []),
+    ]
+    return lines
+
+
+def _relaxation_lines(rx, every, end_step, zero_pressure, frictional) -> list[str]:
+    """Deck lines of the constant-volume relaxation: windows of ``rx.window_steps`` until
+    ``end_step``, each judged at its end by the scene's tests (``relaxation_verdict``: zero
+    pressure over the window, else the pressure trend and the unbalanced ratios), with a
+    checkpoint after each."""
+    ratio_test = f"$(v_unbalanced_force_ratio) < {_lammps_number(rx.unbalanced_force_tolerance)}"
+    if frictional:
+        ratio_test += (
+            f" && $(v_unbalanced_torque_ratio) < {_lammps_number(rx.unbalanced_force_tolerance)}"
+        )
+    return [
+        "",
+        "# relaxation at constant volume, judged at the end of each window",
+        "label relax",
+        "variable stage equal 1",
+        "label relax_window",
+        f"variable relax_left equal {end_step}-step",
+        'if "${relax_left} <= 0" then "variable status string budget_exhausted" "jump SELF finish"',
+        # min(window, left) = window - max(window - left, 0)
+        f"variable window_now equal {rx.window_steps}-"
+        f"({_at_least(f'{rx.window_steps}-v_relax_left', 0)})",
+        f"fix pressure_window all vector {every} c_pressure_virial",
+        *_run("${window_now}"),
+        f'if "$(max(f_pressure_window)) <= {zero_pressure!r}" then '
+        '"variable status string zero_pressure" "jump SELF finish"',
+        # our drift: |slope per step| x window / |mean|; slope() is per sample
+        f"variable drift equal abs(slope(f_pressure_window))/{every}*{rx.window_steps}/"
+        f"({_at_least('abs(ave(f_pressure_window))', 1e-300)})",
+        f'if "$(v_drift) < {rx.pressure_tolerance!r} && {ratio_test}" then '
+        '"variable status string steady" "jump SELF finish"',
+        "unfix pressure_window",
+        *_checkpoint(),
+        "jump SELF relax_window",
+    ]
 
 
 def export_deck(scene: Scene, directory) -> Deck:
@@ -375,35 +523,17 @@ def export_deck(scene: Scene, directory) -> Deck:
     density = scene.particles.density_kg_per_m3
     write_data_file(directory / DATA_FILE, state.position, state.radius, state.box_length, density)
 
-    gamma = t.damping_rate_per_s
-    if gamma == 0.0:
-        damping = ["# no damping: [integrator] damping = 0"]
-    elif _monodisperse(scene):
-        # -gamma m v with one mass for all: fix viscous' coefficient is gamma m (kg/s)
-        mass = float(state.mass[0])
-        damping = [
-            f"# damping -gamma m v: gamma = {gamma!r} 1/s, m = {mass!r} kg",
-            f"fix damping all viscous {gamma * mass!r}",
-        ]
-    else:
-        # fix viscous' coefficient is one per atom type, not per mass; Langevin's drag is
-        # -m v / damp for every atom, and at T = 0 its random force is exactly zero
-        damping = [
-            f"# damping -gamma m v, gamma = {gamma!r} 1/s, as Langevin's drag -m v / damp at "
-            "T = 0 (no random force)",
-            f"fix damping all langevin 0.0 0.0 {1.0 / gamma!r} {LANGEVIN_SEED}",
-        ]
-    notes.append(
-        "damping: LAMMPS applies -gamma m v at the half-step velocity, v(t+dt) = "
-        "v_half (1 - gamma dt/2) + dt/2 F/m; our engine uses the implicit form v(t+dt) = "
-        f"(v_half + dt/2 F/m) / (1 + gamma dt/2): the same to O((gamma dt)^2) = "
-        f"{(gamma * t.time_step_s) ** 2:.1e} per step"
-    )
+    damping, note = _damping_lines(scene, state, t)
+    notes.append(note)
+    rates = [scene.protocol.compression_rate_diameter_per_step]
+    if scene.protocol.gas_compression_rate_diameter_per_step is not None:
+        rates.insert(0, scene.protocol.gas_compression_rate_diameter_per_step)
     notes.append(
         "compression: fix deform changes the box at the end of a step, after the forces; "
-        "our engine rescales before them: LAMMPS' forces see the box one step behind "
-        f"(a strain of {scene.protocol.compression_rate_diameter_per_step:g} diameter / L per "
-        "step)"
+        "our engine rescales before them: LAMMPS' forces (and the rows of series.txt) see "
+        "the box one step behind, a strain of "
+        + " then ".join(f"{rate:g}" for rate in rates)
+        + " diameter / L per step"
     )
     rx = scene.protocol.relaxation
     every = scene.run.sample_interval_steps
@@ -468,6 +598,7 @@ def export_deck(scene: Scene, directory) -> Deck:
         "variable previous_checkpoint string none",
         "variable status string running",
         "variable stage equal 0",
+        "variable list_toggle equal 0",
         "units si",
         "dimension 3",
         "boundary p p p",
@@ -484,28 +615,7 @@ def export_deck(scene: Scene, directory) -> Deck:
         "neigh_modify delay 0 every 1 check yes",
         f"timestep {t.time_step_s!r}",
         *damping,
-        "# measurements (docs/lammps.md)",
-        "compute pressure_virial all pressure NULL virial",
-        "compute translational_ke all ke",
-        "compute rotational_ke all erotate/sphere",
-        "compute contacts all contact/atom",
-        "compute torque all property/atom tqx tqy tqz",
-        "compute normal_force all pair/local force cutoff radius",
-        "compute normal_force_sum all reduce sum c_normal_force",
-        "variable touching atom c_contacts>0",
-        "variable net_force atom sqrt(fx*fx+fy*fy+fz*fz)*v_touching",
-        "variable net_torque atom "
-        "sqrt(c_torque[1]*c_torque[1]+c_torque[2]*c_torque[2]+c_torque[3]*c_torque[3])"
-        "*v_touching",
-        "compute sums all reduce sum c_contacts v_touching v_net_force v_net_torque",
-        "variable n_contacts equal c_sums[1]/2",
-        "variable n_floaters equal count(all)-c_sums[2]",
-        # counts of 0 and forces of 0 give ratios of 0, not a division by zero
-        f"variable mean_normal_force equal c_normal_force_sum/({_at_least('v_n_contacts', 1)})",
-        "variable unbalanced_force_ratio equal "
-        f"c_sums[3]/({_at_least('c_sums[2]', 1)})/({_at_least('v_mean_normal_force', 1e-300)})",
-        f"variable unbalanced_torque_ratio equal c_sums[4]/({_at_least('c_sums[2]', 1)})/"
-        f"({_at_least('v_mean_normal_force', 1e-300)})/{float(np.mean(state.radius))!r}",
+        *_measurement_lines(float(np.mean(state.radius))),
         f"thermo {every}",
         # every compute a row reads, so that they are current at the end of each run
         "thermo_style custom step time lx c_pressure_virial c_translational_ke "
@@ -527,7 +637,7 @@ def export_deck(scene: Scene, directory) -> Deck:
     lines += jump + [
         "",
         "# step 0: the forces of the gas and the first row of the series",
-        "run 0",
+        *_run(0),
         print_row,
         "",
         "# compression: the plan's blocks, the box side linear in the step within each",
@@ -537,66 +647,15 @@ def export_deck(scene: Scene, directory) -> Deck:
             f"label {label}",
             f"fix compress all deform 1 x final 0.0 {box_end!r} y final 0.0 {box_end!r} "
             f"z final 0.0 {box_end!r} remap x",
-            f"run {steps}",
+            *_run(steps),
             "unfix compress",
         ]
         if index == len(blocks) - 1:
             lines.append(print_row)  # our engine samples at the end of the compression
         lines += _checkpoint()
-    ratio_test = f"$(v_unbalanced_force_ratio) < {_lammps_number(rx.unbalanced_force_tolerance)}"
-    if frictional:
-        ratio_test += (
-            f" && $(v_unbalanced_torque_ratio) < {_lammps_number(rx.unbalanced_force_tolerance)}"
-        )
-    lines += [
-        "",
-        "# relaxation at constant volume, judged at the end of each window",
-        "label relax",
-        "variable stage equal 1",
-        "label relax_window",
-        f"variable relax_left equal {end_step}-step",
-        'if "${relax_left} <= 0" then "variable status string budget_exhausted" "jump SELF finish"',
-        # min(window, left) = window - max(window - left, 0)
-        f"variable window_now equal {rx.window_steps}-"
-        f"({_at_least(f'{rx.window_steps}-v_relax_left', 0)})",
-        f"fix pressure_window all vector {every} c_pressure_virial",
-        "run ${window_now}",
-        f'if "$(max(f_pressure_window)) <= {zero_pressure!r}" then '
-        '"variable status string zero_pressure" "jump SELF finish"',
-        # our drift: |slope per step| x window / |mean|; slope() is per sample
-        f"variable drift equal abs(slope(f_pressure_window))/{every}*{rx.window_steps}/"
-        f"({_at_least('abs(ave(f_pressure_window))', 1e-300)})",
-        f'if "$(v_drift) < {rx.pressure_tolerance!r} && {ratio_test}" then '
-        '"variable status string steady" "jump SELF finish"',
-        "unfix pressure_window",
-        *_checkpoint(),
-        "jump SELF relax_window",
-        "",
-        "label finish",
-        'print "JAMMING_STATUS ${status}"',
-        f"dump final all custom 1 {FINAL_DUMP} id radius x y z vx vy vz omegax omegay omegaz "
-        "fx fy fz tqx tqy tqz",
-        'dump_modify final sort id format float "%.17g"',
-    ]
-    if frictional:
-        # the elastic tangential force on atom 1 of each touching pair (pair granular's
-        # single(): svector[0..2] = fs), beside the IDs of the pair
-        lines += [
-            "compute pair_ids all property/local patom1 patom2 cutoff radius",
-            "compute pair_tangential all pair/local p1 p2 p3 cutoff radius",
-            f"dump contacts all local 1 {CONTACTS_DUMP} index c_pair_ids[1] c_pair_ids[2] "
-            "c_pair_tangential[1] c_pair_tangential[2] c_pair_tangential[3]",
-            'dump_modify contacts format float "%.17g"',
-        ]
-    lines += [
-        # the dumps write at the setup of run 0, which also evaluates the computes again
-        # (a checkpoint's init leaves them stale); its setup recomputes the forces at the
-        # same positions and leaves the tangential history as it is
-        "run 0",
-        print_row,
-        "undump final",
-        *(["undump contacts"] if frictional else []),
-    ]
+    lines += _relaxation_lines(rx, every, end_step, zero_pressure, frictional)
+    lines += ["", "label finish", 'print "JAMMING_STATUS ${status}"']
+    lines += _final_state_lines(frictional, print_row)
     lines.append('print "JAMMING_DONE"')
     text = "\n".join(lines) + "\n"
     (directory / DECK_FILE).write_text(text)

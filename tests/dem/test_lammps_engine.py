@@ -104,7 +104,9 @@ def test_the_spring_is_incremental_like_ours_not_a_stored_slip():
 @pytest.fixture(scope="module")
 def beads(tmp_path_factory):
     """300 frictional beads (mu = 0.3) compressed to phi = 0.66 and relaxed by both
-    engines, LAMMPS on 2 ranks through the command line."""
+    engines for the same 6000 steps (a pressure tolerance no run meets: the engines' tests
+    stop at different steps, and a packing still relaxing would be compared with a later
+    one of itself), LAMMPS on 2 ranks through the command line."""
     tmp = tmp_path_factory.mktemp("beads")
     scene_path = tmp / "beads.toml"
     scene_path.write_text(
@@ -119,6 +121,7 @@ def beads(tmp_path_factory):
             checkpoint=2000,
             friction=0.3,
             seed=1,
+            tolerance=1e-12,
         )
     )
     ours = Run.start(load_scene(scene_path), threads=1)
@@ -135,8 +138,8 @@ def test_compress_and_relax_gives_our_pressure_and_coordination(beads, capsys):
     """Same gas, law, time step and compression: the two runs part ways in detail (granular
     dynamics amplifies the lever-arm, damping-discretisation and deform-order differences,
     docs/lammps.md), so the contacts differ, but not the packing's state. Measured over
-    seeds 1-3: |dP|/P <= 0.20 % and |dZ| <= 0.02 (1-3 contacts of ~960); bounds 1 % and
-    0.1."""
+    seeds 1-3 after the same steps: dP/P = +0.15, -0.13, -0.20 % and dZ = +0.007, +0.007,
+    +0.020 (1-3 contacts of ~960); bounds 1 % and 0.1."""
     _, ours, output = beads
     assert main(["measure", str(output), "--json"]) == 0
     theirs = json.loads(capsys.readouterr().out)
