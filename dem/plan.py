@@ -729,7 +729,12 @@ def outside_covered_region(scene: Scene) -> list[str]:
 
 
 def plan_scene(
-    scene: Scene, threads=None, recalibrate=False, calibration=None, relaxation="expected"
+    scene: Scene,
+    threads=None,
+    recalibrate=False,
+    calibration=None,
+    relaxation="expected",
+    radii_and_box=None,
 ) -> dict:
     """The forecast of a ``dem run`` of ``scene``: model, steps, memory and wall time.
 
@@ -745,6 +750,9 @@ def plan_scene(
     relaxation : {"expected", "max", "min", "mid"}
         Which relaxation length ``forecast_wall_s`` assumes ("mid": halfway between the
         expected length and the budget).
+    radii_and_box : tuple, optional
+        ``(radius (N,) m, initial box length m)`` of the scene's gas, when known (the
+        packings of a study series share their compression's).
 
     Returns
     -------
@@ -759,7 +767,7 @@ def plan_scene(
     running = min(threads or numba.config.NUMBA_NUM_THREADS, numba.config.NUMBA_NUM_THREADS)
     law = scene.contact_law()
     family = law_family(law)
-    radius, box = _radii_and_box(scene)
+    radius, box = radii_and_box if radii_and_box is not None else _radii_and_box(scene)
     steps = stage_steps(scene, radius, box)
     if calibration is None:
         calibration, source = rates(family, running, recalibrate)
@@ -888,7 +896,10 @@ def _study_jobs(study, series, recalibrate, calibrations, threads_per_worker):
     n = base.particles.count
     # start-up (interpreter, imports, kernels) is paid once per worker, not per job
     startup = calibration["startup_s"]
-    compression = plan_scene(scene(compress_only=True), threads, calibration=calibration)
+    gas = _radii_and_box(base)  # the same seed and particles for every packing of the series
+    compression = plan_scene(
+        scene(compress_only=True), threads, calibration=calibration, radii_and_box=gas
+    )
     # compress_job copies the run file into path/ at every checkpoint: a second write each
     compression_s = (
         compression["forecast_wall_s"] - startup + compression["stages"]["checkpoints"]["wall_s"]
@@ -901,7 +912,9 @@ def _study_jobs(study, series, recalibrate, calibrations, threads_per_worker):
     write_s = _cost(calibration["write"], n)
 
     def packing(phi, near):
-        p = plan_scene(scene(phi), threads, calibration=calibration, relaxation=near)
+        p = plan_scene(
+            scene(phi), threads, calibration=calibration, relaxation=near, radii_and_box=gas
+        )
         rx = p["stages"]["relaxation"]
         writes = rx["steps_forecast"] // base.run.checkpoint_interval_steps + 1
         return resumed_s + rx["wall_s"] + writes * write_s

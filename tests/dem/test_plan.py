@@ -418,3 +418,20 @@ def test_bad_input_one_line_and_exit_2(args, words, tmp_path, capsys):
     assert main(args) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and words in err and err.startswith("dem plan: error")
+
+
+def test_text_output_names_the_model_and_the_threads(monkeypatch, capsys):
+    """The printed plan says what is integrated, and --threads changes the threads planned
+    for (the memory then counts one force buffer per chunk)."""
+    monkeypatch.setattr(plan, "rates", lambda *a, **k: (_fake_calibration(), "fake"))
+    assert main(["plan", str(BUNDLED[0])]) == 0
+    out = capsys.readouterr().out
+    assert "no (frictionless" in out and "general power" in out and "compression" in out
+    assert main(["plan", str(BUNDLED[1]), "--threads", "1", "--json"]) == 0
+    one = json.loads(capsys.readouterr().out)
+    assert main(["plan", str(BUNDLED[1]), "--threads", "2", "--json"]) == 0
+    two = json.loads(capsys.readouterr().out)
+    assert one["memory"]["chunks"] == 1 and two["memory"]["chunks"] == 2
+    # frictional: a force and a torque buffer of 24 B per particle for each chunk
+    extra = two["memory"]["parts"]["engine_buffers"] - one["memory"]["parts"]["engine_buffers"]
+    assert extra == 500 * 2 * 24
