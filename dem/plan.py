@@ -65,6 +65,13 @@ COVERED_REGION = (
     ),
     (
         "protocol",
+        "gas_compression_rate_diameter_per_step",
+        1e-3,
+        1e-3,
+        "the presets' fast-gas schedule and docs/measurements/schedule_effect, at 1e-3 only",
+    ),
+    (
+        "protocol",
         "target_phi",
         0.45,
         0.75,
@@ -76,6 +83,13 @@ COVERED_REGION = (
         3000,
         40000,
         "fixtures (3000), bundled scenes (5000), presets (10000-40000)",
+    ),
+    (
+        "protocol.relaxation",
+        "max_steps",
+        16_000,
+        2_000_000,
+        "tests' tiny study (1.6e4), fixtures (4e4), bundled scenes (6e4), presets (4e5-2e6)",
     ),
     (
         "protocol.relaxation",
@@ -707,7 +721,11 @@ def outside_covered_region(scene: Scene) -> list[str]:
         ("protocol", "compression_rate_diameter_per_step"): (
             scene.protocol.compression_rate_diameter_per_step
         ),
+        ("protocol", "gas_compression_rate_diameter_per_step"): (
+            scene.protocol.gas_compression_rate_diameter_per_step
+        ),
         ("protocol", "target_phi"): scene.protocol.target_phi,
+        ("protocol.relaxation", "max_steps"): scene.protocol.relaxation.max_steps,
         ("protocol.relaxation", "window_steps"): scene.protocol.relaxation.window_steps,
         ("protocol.relaxation", "pressure_tolerance"): (
             scene.protocol.relaxation.pressure_tolerance
@@ -720,7 +738,7 @@ def outside_covered_region(scene: Scene) -> list[str]:
     out = []
     for table, key, lo, hi, where in COVERED_REGION:
         v = values[(table, key)]
-        if not lo <= v <= hi:
+        if v is not None and not lo <= v <= hi:
             out.append(
                 f"[{table}] {key} = {v:g} lies outside the measured region [{lo:g}, {hi:g}] "
                 f"({where}): speed and accuracy there are not measured"

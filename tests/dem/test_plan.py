@@ -374,10 +374,13 @@ def test_calibration_is_cached_per_machine_and_threads(monkeypatch, tmp_path):
 
 
 def test_knobs_outside_the_measured_region_warn():
-    scene = parse_scene(scene_text("linear", count=20000, fraction=0.01, damping=2.0))
+    scene = parse_scene(
+        scene_text("linear", count=20000, fraction=0.01, damping=2.0, max_steps=100)
+    )
     text = " ".join(plan.outside_covered_region(scene))
     assert "count = 20000" in text and "time_step_fraction = 0.01" in text
-    assert "damping = 2" in text
+    assert "damping = 2" in text and "max_steps = 100" in text
+    assert len(plan.outside_covered_region(scene)) == 4
     for path in BUNDLED:
         assert plan.outside_covered_region(load_scene(path)) == []
 
