@@ -182,7 +182,12 @@ def _apply(S, scratch, lo, hi):
                 k += 1
 
 
-@numba.njit(cache=True)
+#: largest centre (per axis) or radius change of one Monte Carlo move (um); larger proposals are
+#: rejected, which keeps the proposal symmetric and bounds the voxels a move can touch
+MAX_MOVE_UM = 0.6
+
+
+@numba.njit(parallel=True, cache=True)
 def _sweep(
     S,
     image,
@@ -197,53 +202,91 @@ def _sweep(
     vox,
     bg,
     contrast,
-    scratch,
-    seed,
+    colour_start,
+    members,
+    normals,
+    uniforms,
+    box_cells,
     r_min,
     r_max,
+    delta,
 ):
-    """One Monte Carlo sweep: for each droplet (random order) a centre move and a radius move."""
-    np.random.seed(seed)
-    n = params.shape[0]
-    order = np.random.permutation(n)
-    lo = np.empty(3, np.int64)
-    hi = np.empty(3, np.int64)
-    new = np.empty(4)
-    total = 0.0
-    for t in range(n):
-        i = order[t]
-        for kind in range(2):
-            for a in range(4):
-                new[a] = params[i, a]
-            if kind == 0:
-                for a in range(3):
-                    new[a] += steps[i, 0] * np.random.normal()
-            else:
-                new[3] += steps[i, 1] * np.random.normal()
-                if new[3] < r_min or new[3] > r_max:
-                    n_try[i, kind] += 1
+    """One Monte Carlo sweep: for each droplet a centre move and a radius move.
+
+    Droplets are visited colour by colour; the droplets of one colour
+    (``members[colour_start[c]:colour_start[c + 1]]``) cannot touch the same voxel, so they
+    move in parallel and the sweep equals a sequential one in that order, whatever the number
+    of threads. ``normals`` (n, 4) and ``uniforms`` (n, 2) are the move's random numbers;
+    ``delta[i]`` gets the change of sum w (I - model)^2 from droplet i's accepted moves.
+    """
+    for c in range(colour_start.size - 1):
+        for t in numba.prange(colour_start[c], colour_start[c + 1]):
+            i = members[t]
+            lo = np.empty(3, np.int64)
+            hi = np.empty(3, np.int64)
+            new = np.empty(4)
+            scratch = np.empty(box_cells, np.float64)
+            for kind in range(2):
+                for a in range(4):
+                    new[a] = params[i, a]
+                if kind == 0:
+                    for a in range(3):
+                        new[a] += steps[i, 0] * normals[i, a]
+                else:
+                    new[3] += steps[i, 1] * normals[i, 3]
+                n_try[i, kind] += 1
+                too_far = False
+                for a in range(4):
+                    if abs(new[a] - params[i, a]) > MAX_MOVE_UM:
+                        too_far = True
+                if too_far or new[3] < r_min or new[3] > r_max:
                     steps[i, kind] *= 0.9
                     continue
-            d = _move_delta(
-                S, image, weight, params[i], new, s2, vox, bg, contrast, scratch, lo, hi
-            )
-            if d >= 1e299:
-                n_try[i, kind] += 1
-                steps[i, kind] *= 0.9
-                continue
-            x = d * inv_2var / temperature
-            n_try[i, kind] += 1
-            if x <= 0.0 or np.random.random() < math.exp(-x):
-                _apply(S, scratch, lo, hi)
-                for a in range(4):
-                    params[i, a] = new[a]
-                total += d
-                n_accept[i, kind] += 1
-                steps[i, kind] = min(steps[i, kind] * 1.2, 0.5)
-            else:
-                # x1.2 / x0.9 settles at ~37 % acceptance
-                steps[i, kind] = max(steps[i, kind] * 0.9, 1e-4)
-    return total
+                d = _move_delta(
+                    S, image, weight, params[i], new, s2, vox, bg, contrast, scratch, lo, hi
+                )
+                x = d * inv_2var / temperature
+                if x <= 0.0 or uniforms[i, kind] < math.exp(-x):
+                    _apply(S, scratch, lo, hi)
+                    for a in range(4):
+                        params[i, a] = new[a]
+                    delta[i] += d
+                    n_accept[i, kind] += 1
+                    steps[i, kind] = min(steps[i, kind] * 1.2, 0.5)
+                else:
+                    # x1.2 / x0.9 settles at ~37 % acceptance
+                    steps[i, kind] = max(steps[i, kind] * 0.9, 1e-4)
+
+
+def _colour_droplets(params, reach_um, vox, rng):
+    """Greedy colouring: droplets whose boxes (centre +- (reach + 2 voxels) per axis, which hold
+    every voxel a move can touch) overlap get different colours. Returns (colour_start,
+    members), the colours in random order."""
+    from scipy.spatial import cKDTree
+
+    n = len(params)
+    half = reach_um[:, None] + 2 * np.asarray(vox)[None, :]
+    pairs = cKDTree(params[:, :3]).query_pairs(2 * half.max(), p=np.inf, output_type="ndarray")
+    if len(pairs):
+        gap = np.abs(params[pairs[:, 0], :3] - params[pairs[:, 1], :3])
+        pairs = pairs[np.all(gap < half[pairs[:, 0]] + half[pairs[:, 1]], axis=1)]
+    neighbours = [[] for _ in range(n)]
+    for i, j in pairs:
+        neighbours[i].append(j)
+        neighbours[j].append(i)
+    colour = np.full(n, -1)
+    for i in rng.permutation(n):
+        taken = {colour[j] for j in neighbours[i]}
+        c = 0
+        while c in taken:
+            c += 1
+        colour[i] = c
+    order = rng.permutation(colour.max() + 1) if n else np.zeros(0, int)
+    members = (
+        np.concatenate([np.flatnonzero(colour == c) for c in order]) if n else np.zeros(0, int)
+    )
+    counts = np.array([np.sum(colour == c) for c in order], int)
+    return np.concatenate([[0], np.cumsum(counts)]).astype(np.int64), members.astype(np.int64)
 
 
 def weight_map(stack, levels, facet_margin=0.25):
@@ -424,7 +467,7 @@ def anneal(
     steps = np.full((n, 2), float(step_um))
     acc = np.zeros((n_sweeps, 2))
     smax = np.sqrt(s2.max())
-    scratch = np.empty(16, np.float64)
+    rng = np.random.default_rng(seed)
     iterator = range(n_sweeps)
     if progress and n_sweeps:
         from tqdm import tqdm
@@ -434,21 +477,15 @@ def anneal(
     for k in iterator:
         n_acc = np.zeros((n, 2), np.int64)
         n_try = np.zeros((n, 2), np.int64)
-        # the scratch buffer must hold the largest bounding box a move can touch
-        need = (
-            int(
-                np.prod(
-                    np.minimum(
-                        np.ceil(2 * (params[:, 3].max() + CUT * smax + 0.6) / vox + 3),
-                        np.asarray(stack.shape),
-                    )
-                )
-            )
-            + 16
+        # a droplet's moves in one sweep stay within R + CUT sigma + 2 MAX_MOVE of its centre
+        colour_start, members = _colour_droplets(
+            params, params[:, 3] + CUT * smax + 2 * MAX_MOVE_UM, vox, rng
         )
-        if need > scratch.size:
-            scratch = np.empty(need, np.float64)
-        d = _sweep(
+        # voxels in the bounding box of one move (old and new droplet), for the scratch buffer
+        box = np.ceil(2 * (params[:, 3].max() + CUT * smax + MAX_MOVE_UM) / vox + 4)
+        box_cells = int(np.prod(np.minimum(box, np.asarray(stack.shape))))
+        delta = np.zeros(n)
+        _sweep(
             S,
             image,
             weight,
@@ -462,12 +499,16 @@ def anneal(
             vox,
             bg,
             contrast,
-            scratch,
-            int(seed) * 100003 + k,
+            colour_start,
+            members,
+            rng.standard_normal((n, 4)),
+            rng.random((n, 2)),
+            box_cells,
             float(r_min_um),
             float(r_max_um),
+            delta,
         )
-        cost += d * inv_2var
+        cost += delta.sum() * inv_2var
         if k % 10 == 9 or k == n_sweeps - 1:
             # refit the levels and resynchronise the stored cost with a full evaluation
             S[:] = 0.0

@@ -63,3 +63,35 @@ def test_cost_is_lowest_at_truth_along_each_parameter(small_pair_stack):
 def test_radius_bias_of_analytic_model_is_small():
     # the clipped closed-form model against the exact renderer: a few nanometres
     assert abs(radius_bias_um((0.4, 0.2, 0.2), (0.5, 0.17, 0.17), 3.4)) < 0.02
+
+
+def test_annealing_gives_the_same_droplets_on_one_and_two_threads(tmp_path):
+    # the colours keep parallel moves apart and the random numbers are drawn per droplet, so a
+    # seed fixes the packing whatever the thread count (each run in its own process: numba's
+    # thread count is fixed at start)
+    import os
+    import subprocess
+    import sys
+
+    from tests.emulsion_fit.conftest import FIXTURES
+
+    script = (
+        "import sys, numpy as np\n"
+        "from emulsion_fit.stack_io import read_stack\n"
+        "from emulsion_fit.detection import detect_droplets, estimate_grey_levels\n"
+        "from emulsion_fit.annealing import anneal\n"
+        "st = read_stack(sys.argv[1]); d = detect_droplets(st)\n"
+        "r = anneal(st, d.centres_um, d.radii_um, estimate_grey_levels(st), n_sweeps=3,\n"
+        "           progress=False, seed=4)\n"
+        "np.save(sys.argv[2], np.hstack([r.centres_um, r.radii_um[:, None]]))\n"
+    )
+    out = {}
+    for threads in (1, 2):
+        out[threads] = tmp_path / f"t{threads}.npy"
+        env = dict(os.environ, NUMBA_NUM_THREADS=str(threads))
+        stack = os.path.join(FIXTURES, "small_b078_seed3.h5")
+        cmd = [sys.executable, "-c", script, stack, str(out[threads])]
+        subprocess.run(cmd, env=env, check=True)
+    one, two = np.load(out[1]), np.load(out[2])
+    assert len(one) > 30
+    np.testing.assert_array_equal(one, two)
