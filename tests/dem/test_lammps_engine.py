@@ -366,3 +366,34 @@ def test_scene_bench_times_both_engines_and_names_the_cpu(tmp_path, capsys):
     for row in (dem_row, lammps_row):
         assert row["count"] == 1 and row["particle_steps_per_s"] > 0
         assert row["particle_steps_per_s"] == pytest.approx(150 * row["steps"] / row["wall_s"])
+
+
+def test_dem_run_again_resumes_a_killed_deck(tmp_path, capsys):
+    """``dem run --engine lammps`` over a work directory whose deck (the same one) stopped
+    at a checkpoint continues it, and ends where an uninterrupted run ends."""
+    path = _write(
+        tmp_path,
+        scene_text(
+            "hertz_mindlin",
+            count=150,
+            target_phi=0.66,
+            rate=2e-3,
+            max_steps=2000,
+            window=1000,
+            sample=100,
+            checkpoint=500,
+            tolerance=1e-12,
+        ),
+    )
+    scene = load_scene(path)
+    whole = tmp_path / "whole.h5"
+    assert main(["run", str(path), "-o", str(whole), "--engine", "lammps", "-q"]) == 0
+    killed = tmp_path / "killed.h5"
+    deck = export_deck(scene, tmp_path / "killed.h5.lammps")
+    assert run_deck(deck.directory, halt_after_step=600)["status"] == "halted"
+    capsys.readouterr()
+    assert main(["run", str(path), "-o", str(killed), "--engine", "lammps"]) == 0
+    assert "LAMMPS: resuming" in capsys.readouterr().err
+    with h5py.File(whole) as a, h5py.File(killed) as b:
+        for name in ("position", "state/velocity", "state/spring", "timeseries/pressure_Pa"):
+            np.testing.assert_array_equal(a[name][...], b[name][...])
