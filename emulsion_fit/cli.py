@@ -399,8 +399,9 @@ def build_parser():
     f.add_argument(
         "--sweeps",
         type=int,
-        default=25,
-        help="annealing sweeps (default 25: the start is already refined by the PSF fit)",
+        default=40,
+        help="annealing sweeps (default 40; on the 32 um stack 25 left b seed-dependent, "
+        "0.77-0.81, docs/emulsion_fit.md)",
     )
     f.add_argument(
         "--change-tolerance",

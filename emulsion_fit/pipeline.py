@@ -33,7 +33,7 @@ FACET_THICKNESS_START_UM = 0.4
 AREA_ESTIMATORS = ("matched", "integral")
 
 DEFAULT_OPTIONS = dict(
-    n_sweeps=25,
+    n_sweeps=40,
     temperature_start=10.0,
     temperature_end=0.05,
     change_tolerance=0.05,
