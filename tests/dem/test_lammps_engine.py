@@ -397,3 +397,34 @@ def test_dem_run_again_resumes_a_killed_deck(tmp_path, capsys):
     with h5py.File(whole) as a, h5py.File(killed) as b:
         for name in ("position", "state/velocity", "state/spring", "timeseries/pressure_Pa"):
             np.testing.assert_array_equal(a[name][...], b[name][...])
+
+
+def test_a_small_series_brackets_jamming_alike(tmp_path):
+    """300 beads (mu = 0.3, seed 1) compressed to phi = 0.58 and 0.59 and relaxed for up
+    to 20 000 steps: on both engines the first is still creeping at the end of its budget
+    (pressure decaying, 3.2e6 and 3.3e6 Pa) and the second is steady (2.0e7 and 1.9e7 Pa),
+    so both put the onset of a steady jammed state in (0.58, 0.59]. Measured over
+    phi = 0.54-0.62: the same verdict at every phi on both engines."""
+    from dem.peers.lammps_engine import run_scene
+
+    verdicts = {}
+    for phi in (0.58, 0.59):
+        text = scene_text(
+            "hertz_mindlin",
+            count=300,
+            target_phi=phi,
+            rate=2e-3,
+            max_steps=20000,
+            window=2000,
+            sample=200,
+            checkpoint=4000,
+            friction=0.3,
+            seed=1,
+        )
+        scene = load_scene(_write(tmp_path, text))
+        ours = Run.start(scene, threads=1)
+        ours.execute(progress=False)
+        theirs = run_scene(scene, tmp_path / f"lammps_{phi}.h5")
+        verdicts[phi] = (ours.status, theirs.status)
+    assert verdicts[0.58] == ("budget_exhausted", "budget_exhausted")
+    assert verdicts[0.59] == ("steady", "steady")
