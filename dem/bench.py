@@ -25,6 +25,7 @@ import numpy as np
 from . import laws, measure
 from ._kernels.neighbours import wrap_into_box
 from .engine import Engine, at_rest
+from .host import cpu_model
 from .minimise import fire
 from .packing import box_length_for, random_gas, volume_fraction
 
@@ -39,20 +40,6 @@ BENCH_PHI = 0.65
 SETTLE_STEPS = 2000
 # unbalanced force ratio of the minimised packing
 EQUILIBRIUM_TOLERANCE = 1e-6
-
-
-def cpu_model() -> str:
-    """The processor's model name (``/proc/cpuinfo``), printed beside every bench: the same
-    bench gave 1.66x LAMMPS on one 2-core host and 1.41x on another of the same kind."""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    import platform
-
-    return platform.processor() or "unknown"
 
 
 def cache_dir() -> Path:

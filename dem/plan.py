@@ -29,7 +29,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import platform
 import subprocess
 import sys
 import tempfile
@@ -40,6 +39,7 @@ import numpy as np
 
 from . import __version__
 from ._kernels.forces import HERTZ, LINEAR
+from .host import cpu_model
 from .packing import box_length_for, particle_radii, random_gas
 from .protocol import compression_plan, timing
 from .scene import Scene, SceneError, parse_scene
@@ -641,16 +641,6 @@ def calibrate(family, threads, startup=True) -> dict:
     out["load_average"] = os.getloadavg()[0]
     out["measured"] = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
     return out
-
-
-def cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
 
 
 def _kernel_digest() -> str:

@@ -22,6 +22,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from .. import __version__
+from ..host import cpu_model
 
 # A job whose code raised (a file system that hiccuped under a worker, say) is run again
 # up to this many times; it resumes from its last checkpoint, so a retry costs at most one
@@ -215,15 +216,3 @@ class DaskCluster:
             "threads_per_worker": threads[0] if len(threads) == 1 else str(threads),
             "cpu": f"the Dask cluster at {self.address}",
         }
-
-
-def cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    import platform
-
-    return platform.processor() or "unknown"
