@@ -67,7 +67,7 @@ DEFAULTS = dict(
 )
 
 #: ``droplet_volume`` choices: drawn spheres inflated to keep each droplet's volume, or the
-#: undeformed spheres cut by the radical planes (the generator of package versions <= 0.1).
+#: undeformed spheres cut by the radical planes (the only generator before this option).
 DROPLET_VOLUMES = ("conserved", "truncated")
 
 
