@@ -124,6 +124,8 @@ class Deck:
         Side of the gas' box, m.
     frictional : bool
         The deck stores tangential history (and dumps it at the end).
+    pair_lines : tuple of str
+        The deck's pair style, coefficients and integrator lines.
     """
 
     directory: Path
