@@ -211,11 +211,10 @@ def test_the_run_file_records_the_engine_and_reads_like_ours(beads):
         assert math.isnan(f["timeseries/elastic_energy_J"][-2])
 
 
-def test_resumed_deck_keeps_the_tangential_history(tmp_path):
-    """A deck stopped at a relaxation checkpoint and resumed in a new LAMMPS process ends
-    bit for bit where the uninterrupted deck ends: the springs came back with the restart
-    (LAMMPS logs it restoring pair granular's NEIGH_HISTORY fix)."""
-    scene = load_scene(
+def _frictional_restart_scene(tmp_path):
+    """150 frictional beads compressed to phi = 0.66 and relaxed with a checkpoint every 500
+    steps: springs that a restart must carry."""
+    return load_scene(
         _write(
             tmp_path,
             scene_text(
@@ -230,6 +229,13 @@ def test_resumed_deck_keeps_the_tangential_history(tmp_path):
             ),
         )
     )
+
+
+def test_resumed_deck_keeps_the_tangential_history(tmp_path):
+    """A deck stopped at a relaxation checkpoint and resumed in a new LAMMPS process ends
+    bit for bit where the uninterrupted deck ends: the springs came back with the restart
+    (LAMMPS logs it restoring pair granular's NEIGH_HISTORY fix)."""
+    scene = _frictional_restart_scene(tmp_path)
     whole = export_deck(scene, tmp_path / "whole")
     parts = export_deck(scene, tmp_path / "parts")
     run_deck(whole.directory)
@@ -267,21 +273,7 @@ def test_lammps_2021_drops_gran_hertz_history_after_clear_but_not_pair_granular(
     it names its history fix by an instance counter that ``clear`` does not reset
     (NEIGH_HISTORY_HH1 against HH0 in the file), so the springs are silently dropped and
     the pressure moved by 2.5 % (measured)."""
-    scene = load_scene(
-        _write(
-            tmp_path,
-            scene_text(
-                "hertz_mindlin",
-                count=150,
-                target_phi=0.66,
-                rate=2e-3,
-                max_steps=3000,
-                window=1000,
-                sample=100,
-                checkpoint=500,
-            ),
-        )
-    )
+    scene = _frictional_restart_scene(tmp_path)
     deck = export_deck(scene, tmp_path / "deck")
     run_deck(deck.directory, halt_after_step=deck.n_compress_steps + 1)
     start = deck.directory / (deck.directory / "checkpoint.label").read_text().strip()
