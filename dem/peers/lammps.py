@@ -399,6 +399,22 @@ def _tail(path: Path, n_lines: int = 40) -> str:
     return "\n".join(lines[-n_lines:])
 
 
+def launch(cmd, directory, timeout, log, error=RuntimeError):
+    """Run a LAMMPS command line in ``directory``; a timeout or a failed start raises
+    ``error`` with the tail of ``log``. Returns the finished process (output captured)."""
+    try:
+        return subprocess.run(
+            cmd, cwd=directory, capture_output=True, text=True, timeout=timeout, env=_lammps_env()
+        )
+    except subprocess.TimeoutExpired as exc:
+        raise error(
+            f"LAMMPS timed out after {timeout} s in {directory}: {' '.join(cmd)}\n"
+            f"--- log tail ---\n{_tail(log)}"
+        ) from exc
+    except OSError as exc:
+        raise error(f"could not start LAMMPS: {' '.join(cmd)}: {exc}") from exc
+
+
 def _read_dump(path: Path, n: int, n_values: int) -> np.ndarray:
     """Per-atom values (N, n_values) of a single-frame dump whose first column is the ID."""
     lines = path.read_text().splitlines()
@@ -647,17 +663,7 @@ def run_lammps(
             )
         (wd / "in.lammps").write_text("\n".join(script) + "\n")
         log = wd / "log.lammps"
-        try:
-            proc = subprocess.run(
-                cmd, cwd=wd, capture_output=True, text=True, timeout=timeout, env=_lammps_env()
-            )
-        except subprocess.TimeoutExpired as exc:
-            raise RuntimeError(
-                f"LAMMPS timed out after {timeout} s: {' '.join(cmd)}\n"
-                f"--- log tail ---\n{_tail(log)}"
-            ) from exc
-        except OSError as exc:
-            raise RuntimeError(f"could not start LAMMPS: {' '.join(cmd)}: {exc}") from exc
+        proc = launch(cmd, wd, timeout, log)
         text = log.read_text(errors="replace") if log.exists() else ""
         loops = _LOOP_RE.findall(text)
         if proc.returncode != 0 or "ERROR" in text or not loops:

@@ -27,7 +27,6 @@ import json
 import math
 import re
 import shutil
-import subprocess
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -41,11 +40,11 @@ from ..protocol import TIMESERIES_UNITS, Run, compression_plan, initial_state, t
 from ..scene import Scene, SceneError
 from .lammps import (
     LAMMPS_MAX_XMU,
-    _lammps_env,
     _tail,
     find_lammps,
     granular_pair_coeff,
     lammps_version,
+    launch,
     power_table_grid,
     write_data_file,
     write_power_table,
@@ -768,16 +767,7 @@ def run_deck(directory, *, ranks=1, resume=False, halt_after_step=None, exe=None
     if halt_after_step is not None:
         cmd += ["-var", "halt_after_step", str(int(halt_after_step))]
     start = time.perf_counter()
-    try:
-        proc = subprocess.run(
-            cmd, cwd=directory, capture_output=True, text=True, timeout=timeout, env=_lammps_env()
-        )
-    except subprocess.TimeoutExpired as exc:
-        raise LammpsRunError(
-            f"LAMMPS timed out after {timeout} s in {directory}\n--- log tail ---\n{_tail(log)}"
-        ) from exc
-    except OSError as exc:
-        raise LammpsRunError(f"could not start LAMMPS: {' '.join(cmd)}: {exc}") from exc
+    proc = launch(cmd, directory, timeout, log, LammpsRunError)
     wall = time.perf_counter() - start
     text = log.read_text(errors="replace") if log.exists() else ""
     halted = "\nJAMMING_HALTED" in text
