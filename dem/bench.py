@@ -23,8 +23,8 @@ import numba
 import numpy as np
 
 from . import laws, measure
-from ._kernels.neighbours import wrap_into_box
-from .engine import Engine, at_rest
+from ._kernels.neighbours import cell_order, wrap_into_box
+from .engine import Engine, State, at_rest
 from .host import cpu_model
 from .minimise import fire
 from .packing import box_length_for, random_gas, volume_fraction
@@ -92,6 +92,75 @@ def dense_packing(n, phi=BENCH_PHI, seed=7):
     return state.position.copy(), state.radius.copy(), state.box_length
 
 
+def tiling(n, smallest_tile=2000, largest_untiled=20_000):
+    """(particles per tile, tiles per side) of the bench packing of ``n`` particles.
+
+    Up to ``largest_untiled`` the packing is made whole; above, it is a packing of
+    n / k^3 >= ``smallest_tile`` particles repeated k times along each axis (largest k),
+    since compressing and minimising 10^6 particles would take hours here. A tiled
+    periodic packing in equilibrium is one, with every contact a copy.
+    """
+    if n <= largest_untiled:
+        return n, 1
+    for k in range(int(round((n / smallest_tile) ** (1 / 3))) + 1, 1, -1):
+        if n % k**3 == 0 and n // k**3 >= smallest_tile:
+            return n // k**3, k
+    raise ValueError(
+        f"--n {n}: above {largest_untiled} the bench tiles a packing of n / k^3 >= "
+        f"{smallest_tile} particles; give n = k^3 m (e.g. 128000, 1000000)"
+    )
+
+
+def tiled(state, k):
+    """The settled :class:`State` repeated k x k x k times, renumbered in cell order.
+
+    Velocities, spins, forces, torques and tangential springs are copied with the
+    particles; a spring pair (i, j) touching through the periodic image shifted by s boxes
+    joins i of tile T to j of tile T - s (mod k). Cell order is what a compressed gas has
+    (``packing.random_gas``), so the tiles do not leave neighbours far apart in memory.
+    """
+    if k == 1:
+        return state
+    nb, box = state.n_particles, state.box_length
+    offsets = np.stack(np.meshgrid(*[np.arange(k)] * 3, indexing="ij"), -1).reshape(-1, 3)
+
+    def tile_of(t):
+        return (t[..., 0] % k * k + t[..., 1] % k) * k + t[..., 2] % k
+
+    position = (state.position[None] + box * offsets[:, None, :]).reshape(-1, 3)
+    order = cell_order(position, k * box, 2.0 * float(state.radius.max()))
+    rank = np.empty_like(order)
+    rank[order] = np.arange(order.size)
+    pairs, spring = state.spring_pairs, state.spring
+    if pairs is not None and len(pairs):
+        i, j = pairs[:, 0], pairs[:, 1]
+        d = state.position[i] - state.position[j]
+        shift = -np.rint(d / box).astype(np.int64)  # image of j touching i: x_j - shift L
+        t = np.arange(k**3)[:, None]
+        first = rank[t * nb + i]
+        second = rank[tile_of(offsets[:, None, :] - shift[None]) * nb + j]
+        swap = first > second  # keep i < j; the spring of (j, i) is minus that of (i, j)
+        pairs = np.stack([np.where(swap, second, first), np.where(swap, first, second)], -1)
+        spring = np.where(swap[..., None], -1.0, 1.0) * spring[None]
+        pairs, spring = pairs.reshape(-1, 2), spring.reshape(-1, 3)
+
+    def copies(a):
+        return None if a is None else np.tile(a, (k**3,) + (1,) * (a.ndim - 1))[order]
+
+    return State(
+        position=position[order],
+        velocity=copies(state.velocity),
+        radius=copies(state.radius),
+        mass=copies(state.mass),
+        box_length=k * box,
+        force=copies(state.force),
+        angular_velocity=copies(state.angular_velocity),
+        torque=copies(state.torque),
+        spring_pairs=pairs,
+        spring=spring,
+    )
+
+
 def bench_law(name):
     """(law, radius m, density kg/m^3) of the paper's materials for a bench law name."""
     if name == "hertz_mindlin":
@@ -115,14 +184,17 @@ def run_bench(
     once per repeat, so that a slow spell of the machine falls on all of them alike and
     the ratios between laws keep.
     """
-    position1, radius1, box1 = dense_packing(n)
+    n_tile, tiles = tiling(n)
+    position1, radius1, box1 = dense_packing(n_tile)
     steps = steps or max(200, int(2e7 / n))
     counts = [t or numba.config.NUMBA_NUM_THREADS for t in threads]
     cases = []
     for name in law_names:
         law, r, density = bench_law(name)
         for count in counts:
-            cases.append(_settle(name, law, r, density, position1, radius1, box1, count, skin))
+            cases.append(
+                _settle(name, law, r, density, position1, radius1, box1, count, skin, tiles)
+            )
     for _ in range(repeat):
         for case in cases:
             _timed_run(case, steps)
@@ -146,15 +218,20 @@ def run_bench(
     return out
 
 
-def _settle(name, law, r, density, position1, radius1, box1, threads, skin):
-    """The bench packing relaxed under ``law`` (and the kernels compiled), not timed."""
+def _settle(name, law, r, density, position1, radius1, box1, threads, skin, tiles=1):
+    """The bench packing relaxed under ``law`` (and the kernels compiled), not timed; a
+    packing of ``tiles``^3 copies of the settled one if ``tiles`` > 1."""
     state = at_rest(position1 * r, radius1 * r, density, box1 * r, law.frictional)
     t = law.contact_time(state.mass, state.radius, MAX_OVERLAP)
     dt = TIME_STEP_FRACTION * t
     engine = Engine(state, law, dt, 0.5 / t, skin * 2 * r, threads)
     engine.advance(SETTLE_STEPS)
     engine.store_springs()
-    settled = state.copy()
+    network = measure.contact_network(state.position, state.radius, state.box_length, law)
+    unbalanced = measure.unbalanced_force_ratio(state.force, network)
+    settled = tiled(state.copy(), tiles)
+    if tiles > 1:
+        engine = Engine(settled.copy(), law, dt, 0.0, skin * 2 * r, threads, compute_forces=False)
     builds = []
     for _ in range(5):
         start = time.perf_counter()
@@ -169,9 +246,9 @@ def _settle(name, law, r, density, position1, radius1, box1, threads, skin):
         "dt": dt,
         "skin": skin * 2 * r,
         "settled": settled,
-        "network": measure.contact_network(
-            settled.position, settled.radius, settled.box_length, law
-        ),
+        "tiles": tiles,
+        "contacts_per_particle": 2.0 * network.n_contacts / network.n_particles,
+        "unbalanced_force_ratio": unbalanced,
         "walls": [],
         "rebuilds": [],
     }
@@ -219,13 +296,14 @@ def _entry(case, steps):
         "wall_s_all": case["walls"],
         "threads": case["threads"],
         "particle_steps_per_s": n * steps / wall,
-        "contacts_per_particle": 2.0 * case["network"].n_contacts / n,
+        "contacts_per_particle": case["contacts_per_particle"],
+        "tiles_per_side": case["tiles"],
         "neighbour_entries_per_particle": case["entries"],
         "phi": volume_fraction(settled.radius, settled.box_length),
         "time_step_s": case["dt"],
         "rebuilds": case["rebuilds"],
         "neighbour_list_build_s": case["build_s"],
-        "unbalanced_force_ratio": measure.unbalanced_force_ratio(settled.force, case["network"]),
+        "unbalanced_force_ratio": case["unbalanced_force_ratio"],
         "particle_state_bytes_per_particle": case["state_bytes"],
         "neighbour_list_bytes_per_particle": case["list_bytes"],
     }

@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import resource
 import sys
 from pathlib import Path
 
@@ -183,6 +184,7 @@ def cmd_export(args):
 
 def cmd_bench(args):
     from .bench import BENCH_LAWS, run_bench
+    from .host import cpu_model
 
     if args.sweep:
         return _sweep(args)
@@ -192,16 +194,38 @@ def cmd_bench(args):
         raise UsageError(f"dem bench --repeat {args.repeat}: must be at least 1")
     names = BENCH_LAWS if args.law == "all" else (args.law,)
     threads = tuple(int(t) for t in args.threads.split(","))
-    res = run_bench(
-        args.n, names, args.steps, threads, args.lammps, skin=args.skin, repeat=args.repeat
-    )
+    try:
+        sizes = [int(float(n)) for n in args.n.split(",")]
+    except ValueError:
+        raise UsageError(f"dem bench --n {args.n}: give particle counts, e.g. 2000,128000,1e6")
+    runs = []
+    for n in sizes:
+        try:
+            res = run_bench(
+                n, names, args.steps, threads, args.lammps, skin=args.skin, repeat=args.repeat
+            )
+        except ValueError as err:
+            raise UsageError(f"dem bench {err}") from err
+        # the process's peak so far: with N increasing, that of the largest run
+        res["peak_resident_bytes"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+        runs.append(res)
+        if not args.json:
+            _print_bench(res, args.repeat)
     if args.json:
-        print(_dumps(res))
-        return 0
+        print(_dumps(runs[0] if len(runs) == 1 else {"cpu_model": cpu_model(), "runs": runs}))
+    elif len(runs) > 1:
+        _print_scaling(runs)
+    return 0
+
+
+def _print_bench(res, repeat):
+    first = res["results"][0]
+    tiles = first["tiles_per_side"]
+    made = f" ({tiles}^3 copies of a settled N = {first['n_particles'] // tiles**3})"
     print(
-        f"dem bench: N = {res['n_particles']}, phi = {res['results'][0]['phi']:.3f}, "
-        f"{res['results'][0]['steps']} steps, best of {args.repeat} runs on each side; "
-        f"CPU {res['cpu_model']}"
+        f"dem bench: N = {res['n_particles']}{made if tiles > 1 else ''}, "
+        f"phi = {first['phi']:.3f}, {first['steps']} steps, best of {repeat} runs on each "
+        f"side; peak memory {res['peak_resident_bytes'] / 2**30:.2f} GiB; CPU {res['cpu_model']}"
     )
     print(
         f"  {'law':20s} {'threads':>7s} {'particle-steps/s':>17s} {'vs HM':>6s} {'Z':>5s} "
@@ -217,7 +241,19 @@ def cmd_bench(args):
             f"{nbytes:10.0f} {peer.get('particle_steps_per_s', nan):17.3e} "
             f"{peer.get('dem_over_lammps', nan):10.2f}"
         )
-    return 0
+
+
+def _print_scaling(runs):
+    """Particle-steps/s of each law and thread count against N, relative to the first N."""
+    sizes = [r["n_particles"] for r in runs]
+    print("scaling: particle-steps/s relative to N = " + f"{sizes[0]}")
+    print(f"  {'law':20s} {'threads':>7s} " + " ".join(f"{n:>10d}" for n in sizes))
+    for k, e in enumerate(runs[0]["results"]):
+        rates = [r["results"][k]["particle_steps_per_s"] for r in runs]
+        print(
+            f"  {e['law']:20s} {e['threads']:7d} "
+            + " ".join(f"{rate / rates[0]:10.3f}" for rate in rates)
+        )
 
 
 def _scene_bench(args):
@@ -249,7 +285,7 @@ def _sweep(args):
     from .tradeoff import skin_sweep, time_step_sweep
 
     law = "frictionless_hertz" if args.law == "all" else args.law
-    n = min(args.n, 4000) if args.n == 10_000 else args.n
+    n = 4000 if args.n == "10000" else int(float(args.n))
     res = time_step_sweep(law, n) if args.sweep == "time_step" else skin_sweep(law, n)
     if args.json:
         print(_dumps(res))
@@ -457,7 +493,12 @@ def main(argv=None):
     p.set_defaults(func=cmd_export)
 
     p = sub.add_parser("bench", help="time the force and integration loop")
-    p.add_argument("--n", type=int, default=10_000, help="particles (default 10000)")
+    p.add_argument(
+        "--n",
+        default="10000",
+        help="particles, or comma-separated counts for a scaling table (default 10000; "
+        "above 20000 a tiled packing, N = k^3 m with m >= 2000, e.g. 1000000)",
+    )
     p.add_argument(
         "--law", default="all", choices=("all", "hertz_mindlin", "emulsion", "frictionless_hertz")
     )

@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from ._kernels.forces import HERTZ, LINEAR, POWER
+from ._kernels.vector_math import NO_TABLE, power_table
 
 # Velocity Verlet is stable while omega_max dt < 2. For a particle with Z contacts of
 # stiffness k, Gershgorin bounds omega_max^2 by 2 Z k / m; with the kissing number Z = 12
@@ -76,13 +77,15 @@ class ContactLaw:
 
     @property
     def kernel_parameters(self) -> tuple:
-        """(K, n, kind, k_t / 2, mu): the law as the force kernels take it."""
+        """(K, n, kind, k_t / 2, mu, power table): the law as the force kernels take it; the
+        table of (R xi)^(n-1) is that of a general exponent (a placeholder otherwise)."""
         return (
             float(self.prefactor),
             float(self.exponent),
             self.kind,
             float(self.shear_prefactor),
             float(self.friction),
+            power_table(self.exponent - 1.0) if self.kind == POWER else NO_TABLE,
         )
 
     @property

@@ -162,19 +162,19 @@ def model_of(scene: Scene) -> dict:
     Mirrors :class:`dem.engine.Engine` and the force kernels: a law is frictional (and gets
     angular velocities, torques, a torque buffer per chunk and one tangential spring per
     neighbour entry) only when mu > 0 and the shear prefactor is positive; the normal force
-    is evaluated as K xi (n = 1), K sqrt(R xi) xi (n = 3/2) or K exp((n - 1) ln(R xi)) xi.
+    is evaluated as K xi (n = 1), K sqrt(R xi) xi (n = 3/2) or K (R xi)^(n - 1) xi, the power
+    from a table of the law's exponent.
     """
     law = scene.contact_law()
     kernel = {LINEAR: "linear (n = 1)", HERTZ: "square root (n = 3/2)"}.get(
-        law.kind, f"general power (n = {law.exponent:.4g}, exp((n-1) ln x) without libm)"
+        law.kind, f"general power (n = {law.exponent:.4g}, (R xi)^(n-1) from a table)"
     )
     frictional = law.frictional
     if not frictional:
         coulomb = "none (frictionless)"
     elif math.isinf(law.friction):
-        # forces._tangential_block: cap = min(1, mu F_n / |s|) is computed for every contact;
-        # with mu = inf it is always 1. No separate kernel: the cost of a finite mu.
-        coulomb = "mu = inf: the cap min(1, mu F_n/|s|) is computed per contact and never binds"
+        # forces._tangential_block skips the cap's pass when mu = inf
+        coulomb = "mu = inf: no Coulomb cap (its pass over the contacts is skipped)"
     else:
         coulomb = f"mu = {law.friction:g}: springs capped at mu F_n"
     notes = []

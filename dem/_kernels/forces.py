@@ -3,11 +3,11 @@
 Every normal law of the project has the form F_n = K (R xi)^(n-1) xi (Hertz: n = 3/2,
 K = (2/3) k_n; emulsion: n from the law file; linear: n = 1), so one kernel serves all,
 with the exponent's special cases (1, 3/2) taken without a power at all and the general
-case by a vectorisable power (vector_math.py).
+case by a tabulated power (vector_math.py).
 
 Arguments travel in three bundles: ``neighbours`` = (start, index, image), the half list in
 CSR form with image codes (see ``neighbours.build_half_list``); ``law`` = (K, n, kind,
-shear prefactor, mu), :attr:`dem.laws.ContactLaw.kernel_parameters`; ``chunking`` =
+shear prefactor, mu, power table), :attr:`dem.laws.ContactLaw.kernel_parameters`; ``chunking`` =
 (bounds, incoming_start, incoming), the chunk ranges and the rows they share
 (``neighbours.shared_rows``).
 
@@ -25,7 +25,7 @@ import numpy as np
 from numba import njit, prange
 
 from .neighbours import image_shifts
-from .vector_math import FAST, power_block
+from .vector_math import FAST, NO_TABLE, power_block
 
 LINEAR = 0
 HERTZ = 1
@@ -71,8 +71,9 @@ FRICTIONAL_ROWS = AJ + 1
 
 
 @njit(cache=True, error_model="numpy", fastmath=FAST)
-def _normal_block(block, m, prefactor, exponent, kind, mantissa, exponent_bits):
-    """Unit normals n (j to i), F_n and sqrt(R xi) of the m contacts of a block."""
+def _normal_block(block, m, prefactor, power, kind, mantissa):
+    """Unit normals n (j to i), F_n and sqrt(R xi) of the m contacts of a block; ``power``
+    is the table of (R xi)^(n-1) of a general exponent (``vector_math.power_table``)."""
     dx, dy, dz, ri, rj = block[DX], block[DY], block[DZ], block[RI], block[RJ]
     nx, ny, nz, fn, root = block[NX], block[NY], block[NZ], block[FN], block[ROOT]
     xi = block[OVERLAP]
@@ -95,14 +96,15 @@ def _normal_block(block, m, prefactor, exponent, kind, mantissa, exponent_bits):
             fn[c] = prefactor * root[c] * xi[c]
     else:
         scaled = block[SCRATCH]
-        power_block(root, exponent - 1.0, scaled, m, mantissa, exponent_bits)
+        power_block(root, power, scaled, m, mantissa)
         for c in range(m):
             fn[c] = prefactor * scaled[c] * xi[c]
 
 
 @njit(cache=True, error_model="numpy", fastmath=FAST)
 def _tangential_block(block, m, shear_prefactor, friction, dt):
-    """Turn, increment and cap the springs of a block; lever arms R - xi (see below)."""
+    """Turn, increment and (for finite mu) cap the springs of a block; lever arms R - xi
+    (see :func:`frictional_chunks`)."""
     nx, ny, nz, fn, root = block[NX], block[NY], block[NZ], block[FN], block[ROOT]
     vx, vy, vz = block[VX], block[VY], block[VZ]
     wix, wiy, wiz, wjx, wjy, wjz = (
@@ -143,13 +145,19 @@ def _tangential_block(block, m, shear_prefactor, friction, dt):
         # restore |s| after removing its normal part (pitfalls: LAMMPS PR #4244)
         g = np.sqrt(1.0 + sn * sn / max(a * a + b * b + d * d, 1e-300))
         k = shear_prefactor * root[c] * dt
-        a = a * g + k * ux
-        b = b * g + k * uy
-        d = d * g + k * uz
-        cap = min(1.0, friction * fn[c] / np.sqrt(max(a * a + b * b + d * d, 1e-300)))
-        sx[c] = a * cap
-        sy[c] = b * cap
-        sz[c] = d * cap
+        sx[c] = a * g + k * ux
+        sy[c] = b * g + k * uy
+        sz[c] = d * g + k * uz
+    if friction < np.inf:
+        # Coulomb (Eq. 4); with mu = inf the cap never binds and is not computed
+        for c in range(m):
+            a = sx[c]
+            b = sy[c]
+            d = sz[c]
+            cap = min(1.0, friction * fn[c] / np.sqrt(max(a * a + b * b + d * d, 1e-300)))
+            sx[c] = a * cap
+            sy[c] = b * cap
+            sz[c] = d * cap
 
 
 @njit(cache=True, error_model="numpy", fastmath=FAST)
@@ -200,7 +208,7 @@ def _stage_normal(block, slot, position, radius, shifts, i, ri, j, code, pair_i,
 def frictionless_chunks(position, radius, box_length, neighbours, law, chunking, buffer):
     """Pair forces of each chunk's rows into ``buffer[c]``; sum with :func:`reduce_chunks`."""
     start, index, image = neighbours
-    prefactor, exponent, kind = law[0], law[1], law[2]
+    prefactor, kind, power = law[0], law[2], law[5]
     bounds = chunking[0]
     n_chunks = bounds.shape[0] - 1
     shifts = image_shifts(box_length)
@@ -210,8 +218,7 @@ def frictionless_chunks(position, radius, box_length, neighbours, law, chunking,
         block = np.empty((FRICTIONLESS_ROWS, BLOCK))
         pair_i = np.empty(BLOCK, np.uint64)
         pair_j = np.empty(BLOCK, np.uint64)
-        mantissa = np.empty(BLOCK, np.int64)
-        exponent_bits = np.empty(BLOCK, np.int64)
+        mantissa = np.empty(BLOCK)
         m = 0
         for i in range(bounds[c], bounds[c + 1]):
             # unsigned indices spare numba's negative-index wraparound on every access
@@ -225,11 +232,11 @@ def frictionless_chunks(position, radius, box_length, neighbours, law, chunking,
                     block, slot, position, radius, shifts, u, ri, j, image[e], pair_i, pair_j
                 )
                 if m == BLOCK:
-                    _normal_block(block, m, prefactor, exponent, kind, mantissa, exponent_bits)
+                    _normal_block(block, m, prefactor, power, kind, mantissa)
                     _scatter_normal(block, m, pair_i, pair_j, buf)
                     m = 0
         if m:
-            _normal_block(block, m, prefactor, exponent, kind, mantissa, exponent_bits)
+            _normal_block(block, m, prefactor, power, kind, mantissa)
             _scatter_normal(block, m, pair_i, pair_j, buf)
 
 
@@ -285,8 +292,7 @@ def frictional_chunks(
         pair_i = np.empty(BLOCK, np.uint64)
         pair_j = np.empty(BLOCK, np.uint64)
         entry = np.empty(BLOCK, np.uint64)
-        mantissa = np.empty(BLOCK, np.int64)
-        exponent_bits = np.empty(BLOCK, np.int64)
+        mantissa = np.empty(BLOCK)
         m = 0
         for i in range(bounds[c], bounds[c + 1]):
             # unsigned indices spare numba's negative-index wraparound on every access
@@ -309,21 +315,17 @@ def frictional_chunks(
                 entry[slot] = e
                 m += touching
                 if m == BLOCK:
-                    _frictional_block(
-                        block, m, prefactor, shear_prefactor, friction, dt, mantissa, exponent_bits
-                    )
+                    _frictional_block(block, m, prefactor, shear_prefactor, friction, dt, mantissa)
                     _scatter_frictional(block, m, pair_i, pair_j, entry, spring, buf, tbuf)
                     m = 0
         if m:
-            _frictional_block(
-                block, m, prefactor, shear_prefactor, friction, dt, mantissa, exponent_bits
-            )
+            _frictional_block(block, m, prefactor, shear_prefactor, friction, dt, mantissa)
             _scatter_frictional(block, m, pair_i, pair_j, entry, spring, buf, tbuf)
 
 
 @njit(cache=True, error_model="numpy", fastmath=FAST)
-def _frictional_block(block, m, prefactor, shear_prefactor, friction, dt, mantissa, exponent_bits):
-    _normal_block(block, m, prefactor, 1.5, HERTZ, mantissa, exponent_bits)
+def _frictional_block(block, m, prefactor, shear_prefactor, friction, dt, mantissa):
+    _normal_block(block, m, prefactor, NO_TABLE, HERTZ, mantissa)
     _tangential_block(block, m, shear_prefactor, friction, dt)
 
 

@@ -1,14 +1,22 @@
-"""x**p over a block of positive doubles, written so that LLVM vectorises it.
+"""x**p over a block of positive doubles, for the force laws' non-integer exponents.
 
-numba's ``**`` calls libm's scalar ``pow``, which stops the vectorisation of the pair loop;
-without Intel's SVML (which pip's llvmlite lacks) there is no vector ``pow``. This computes
-exp(p ln x) in plain arithmetic and integer bit operations on array views: ln x by the
-atanh series on the mantissa reduced to [sqrt(1/2), sqrt(2)), exp by its Taylor series on
-r = y - k ln 2 with |r| <= ln(2)/2, and 2^k built in the exponent bits. No step converts
-between int64 and double (AVX2 has no instruction for it). Relative error below 2e-14 for
-normal doubles x (>= 2.2e-308; subnormals are not handled, and R xi in m^2 never comes
-near them) with |p ln x| < 700, tested against ``numpy.power``.
+numba's ``**`` calls libm's scalar ``pow`` (25 ns here), and pip's llvmlite has no vector
+``pow``. The exponent p of a law is fixed, so its powers are tabulated once
+(:func:`power_table`) and each x**p costs two table reads and a short series:
+
+    x = 2^e m0 (1 + t),   x^p = 2^(e p) * m0^p * (1 + t)^p,
+
+with m0 the centre of one of 2^8 intervals of the mantissa [1, 2), so |t| < 2^-9, and
+(1 + t)^p by its binomial series to t^6 (truncation below 1e-20). 2^(e p) for every
+exponent e and m0^p for every interval are computed in extended precision and rounded
+once, so the result carries three roundings: relative error below 1e-15 (tested
+against 80-bit ``numpy.power``), against 2e-14 of the exp(p ln x) series this replaced at
+a third of its cost. Normal doubles x only (R xi in m^2 never comes near the subnormals),
+with x^p itself a normal double.
 """
+
+import functools
+from decimal import Decimal, localcontext
 
 import numpy as np
 from numba import njit
@@ -18,115 +26,80 @@ from numba import njit
 # blow-up checks.
 FAST = {"contract", "arcp", "nsz"}
 
-_MANTISSA = 0x000FFFFFFFFFFFFF
-_ONE = 0x3FF0000000000000  # bits of 1.0
-_TWO52 = 0x4330000000000000  # bits of 2^52: OR an integer < 2^52 in, subtract 2^52
-_SQRT2 = 1.4142135623730951
-_LN2_HI = 0.693147180369123816490  # ln 2 in two parts so that k * _LN2_HI is exact
-_LN2_LO = 1.90821492927058770002e-10
-_INV_LN2 = 1.4426950408889634
-_ROUND = 6755399441055744.0  # 1.5 * 2^52: k + _ROUND holds the integer k in its low bits
-_ROUND_BITS = 0x4338000000000000
+MANTISSA_BITS = 8
+_EXPONENTS = 2048  # values of the biased exponent field
+_SERIES = 6  # binomial coefficients p, p(p-1)/2, ... of (1 + t)^p
+_INTERVALS = 1 << MANTISSA_BITS
+# layout of a power table: 2^(e p) by biased exponent, the series coefficients, then for
+# each mantissa interval (m0^p, 1/m0, m0)
+_COEFFICIENTS = _EXPONENTS
+_MANTISSAS = _EXPONENTS + _SERIES
+TABLE_SIZE = _MANTISSAS + 3 * _INTERVALS
+NO_TABLE = np.zeros(TABLE_SIZE)  # stands in for laws without a power (linear, Hertz)
+NO_TABLE.flags.writeable = False
+
+
+@functools.lru_cache(maxsize=16)
+def power_table(p):
+    """The table of x**p for :func:`power_block`, for a fixed exponent ``p`` (read-only)."""
+    p = float(p)
+    table = np.empty(TABLE_SIZE)
+    biased = np.arange(_EXPONENTS)
+    with np.errstate(over="ignore", under="ignore"):
+        table[:_EXPONENTS] = _exact_powers(2.0, (biased - 1023).astype(float), p)
+    table[0] = table[_EXPONENTS - 1] = np.nan  # subnormals, inf and nan: outside the domain
+    coefficient = 1.0
+    for k in range(_SERIES):
+        coefficient *= (p - k) / (k + 1)  # the series' own terms are far below its rounding
+        table[_COEFFICIENTS + k] = coefficient
+    m0 = 1.0 + (np.arange(_INTERVALS) + 0.5) / _INTERVALS  # exact in binary
+    rows = table[_MANTISSAS:].reshape(_INTERVALS, 3)
+    rows[:, 0] = _exact_powers(m0, 1.0, p)
+    rows[:, 1] = 1.0 / m0
+    rows[:, 2] = m0
+    table.flags.writeable = False
+    return table
+
+
+def _exact_powers(base, scale, p):
+    """base ** (scale * p) rounded once to double (base, scale: doubles or arrays).
+
+    In 80-bit long double the product scale * p of an exponent of at most 11 bits and a
+    53-bit p is exact and ``pow`` is good to an ulp of 64 bits; where long double is plain
+    double (some ARM platforms) 40-digit decimal arithmetic does it, 50 times slower.
+    """
+    base, scale = np.broadcast_arrays(np.asarray(base, float), np.asarray(scale, float))
+    if np.finfo(np.longdouble).nmant >= 63:
+        wide = np.power(base.astype(np.longdouble), scale.astype(np.longdouble) * np.longdouble(p))
+        return wide.astype(float)
+    with localcontext() as ctx:
+        ctx.prec = 40
+        pairs = zip(base.ravel(), scale.ravel())
+        out = [float(Decimal(b) ** (Decimal(s) * Decimal(p))) for b, s in pairs]
+    return np.array(out).reshape(base.shape)
 
 
 @njit(cache=True, error_model="numpy", fastmath=FAST)
-def power_block(x, p, out, m, mantissa, exponent):
-    """out[:m] = x[:m] ** p for x > 0; ``mantissa``, ``exponent``: int64 scratch of size >= m."""
+def power_block(x, table, out, m, mantissa):
+    """out[:m] = x[:m] ** p for x > 0, with ``table = power_table(p)``; ``mantissa``:
+    float64 scratch of size >= m."""
     bits = x.view(np.int64)
+    mantissa_bits = mantissa.view(np.int64)
     for c in range(m):
-        mantissa[c] = (bits[c] & _MANTISSA) | _ONE
-        exponent[c] = ((bits[c] >> 52) & 0x7FF) | _TWO52
-    mf = mantissa.view(np.float64)
-    ef = exponent.view(np.float64)
+        mantissa_bits[c] = (bits[c] & 0x000FFFFFFFFFFFFF) | 0x3FF0000000000000
+    c1 = table[_COEFFICIENTS]
+    c2 = table[_COEFFICIENTS + 1]
+    c3 = table[_COEFFICIENTS + 2]
+    c4 = table[_COEFFICIENTS + 3]
+    c5 = table[_COEFFICIENTS + 4]
+    c6 = table[_COEFFICIENTS + 5]
     for c in range(m):
-        v = mf[c]
-        e = ef[c] - 4503599627370496.0 - 1023.0
-        big = v > _SQRT2
-        v = v * 0.5 if big else v
-        e = e + 1.0 if big else e
-        s = (v - 1.0) / (v + 1.0)
-        s2 = s * s
-        atanh = s * (
-            1.0
-            + s2
-            * (
-                1.0 / 3
-                + s2
-                * (
-                    1.0 / 5
-                    + s2
-                    * (
-                        1.0 / 7
-                        + s2
-                        * (
-                            1.0 / 9
-                            + s2
-                            * (
-                                1.0 / 11
-                                + s2
-                                * (
-                                    1.0 / 13
-                                    + s2 * (1.0 / 15 + s2 * (1.0 / 17 + s2 * (1.0 / 19 + s2 / 21)))
-                                )
-                            )
-                        )
-                    )
-                )
-            )
-        )
-        # p ln x = (p e) ln 2 + 2 p atanh(s), carried as k ln 2 + r
-        pe = p * e
-        k = np.floor(pe + 0.5)
-        r = (pe - k) * _LN2_HI + (pe - k) * _LN2_LO + 2.0 * p * atanh
-        j = np.floor(r * _INV_LN2 + 0.5)
-        k += j
-        r = (r - j * _LN2_HI) - j * _LN2_LO
-        out[c] = 1.0 + r * (
-            1.0
-            + r
-            * (
-                1.0 / 2
-                + r
-                * (
-                    1.0 / 6
-                    + r
-                    * (
-                        1.0 / 24
-                        + r
-                        * (
-                            1.0 / 120
-                            + r
-                            * (
-                                1.0 / 720
-                                + r
-                                * (
-                                    1.0 / 5040
-                                    + r
-                                    * (
-                                        1.0 / 40320
-                                        + r
-                                        * (
-                                            1.0 / 362880
-                                            + r
-                                            * (
-                                                1.0 / 3628800
-                                                + r
-                                                * (
-                                                    1.0 / 39916800
-                                                    + r * (1.0 / 479001600 + r / 6227020800.0)
-                                                )
-                                            )
-                                        )
-                                    )
-                                )
-                            )
-                        )
-                    )
-                )
-            )
-        )
-        mf[c] = k + _ROUND
-    for c in range(m):
-        mantissa[c] = (((mantissa[c] - _ROUND_BITS) + 1023) & 0x7FF) << 52  # bits of 2^k
-    for c in range(m):
-        out[c] *= mf[c]
+        b = bits[c]
+        # unsigned indices spare numba's negative-index wraparound
+        e = np.uint64((b >> 52) & 0x7FF)
+        j = np.uint64(_MANTISSAS + 3 * ((b >> (52 - MANTISSA_BITS)) & (_INTERVALS - 1)))
+        # m - m0 is exact (same binade), so t carries only the rounding of 1/m0
+        t = (mantissa[c] - table[j + 2]) * table[j + 1]
+        s = t * (c1 + t * (c2 + t * (c3 + t * (c4 + t * (c5 + t * c6)))))
+        m0p = table[j]
+        out[c] = table[e] * (m0p + m0p * s)

@@ -711,9 +711,10 @@ def _run_scene(text):
 def test_emulsion_law_of_exponent_one_is_the_linear_law(tmp_path):
     """A law file of exponent 1 and prefactor 4 pi gives K = 4 pi sigma, the linear law,
     and a compress-and-relax run of 60 droplets identical to the linear scene's bit for
-    bit (same kernel branch). The general power kernel (x^p by exp(p ln x)) at n = 1 gives
-    the linear forces to the last bit as well (measured: identical)."""
+    bit (same kernel branch). The general power kernel (x^p from the table of p = 0) at
+    n = 1 gives the linear forces to the last bit as well."""
     from dem._kernels.forces import LINEAR, POWER, frictionless_forces
+    from dem._kernels.vector_math import power_table
 
     from .builders import PAPER_LAW_FILE, scene_text
 
@@ -743,7 +744,7 @@ def test_emulsion_law_of_exponent_one_is_the_linear_law(tmp_path):
             e.state.radius,
             e.state.box_length,
             e._neighbours,
-            (linear_law.prefactor, 1.0, kind, 0.0, 0.0),
+            (linear_law.prefactor, 1.0, kind, 0.0, 0.0, power_table(0.0)),
             e._chunking,
             e.buffer,
             out,

@@ -73,7 +73,7 @@ def test_model_flags_are_the_engines(law, friction, family, rotations):
     # one spring per neighbour entry in a frictional engine, none otherwise
     assert run.engine._spring.shape[0] == (run.engine.neighbour_entries if rotations else 0)
     if math.isinf(friction):
-        assert "never binds" in model["coulomb_cap"]
+        assert "no Coulomb cap" in model["coulomb_cap"]
     if law == "hertz_mindlin" and friction == 0.0:
         assert any("frictionless path" in note for note in model["notes"])
 

@@ -1,9 +1,9 @@
-"""The vectorisable power used for non-integer force exponents, against numpy.power."""
+"""The tabulated power used for non-integer force exponents, against 80-bit numpy.power."""
 
 import numpy as np
 import pytest
 
-from dem._kernels.vector_math import power_block
+from dem._kernels.vector_math import power_block, power_table
 
 
 @pytest.mark.parametrize("p", [0.2820512820512822, 0.5, 1.0, 1e-4, -1.7, 2.3])
@@ -15,6 +15,7 @@ def test_power_block_matches_numpy_power(p):
     )  # normal doubles only
     x = x[np.abs(p * np.log(x)) < 700]  # the documented domain
     out = np.empty_like(x)
-    scratch = [np.empty(x.size, np.int64) for _ in range(2)]
-    power_block(x, p, out, x.size, *scratch)
-    np.testing.assert_allclose(out, x**p, rtol=2e-14, atol=0)
+    power_block(x, power_table(p), out, x.size, np.empty_like(x))
+    exact = np.power(x.astype(np.longdouble), np.longdouble(p))
+    # three roundings: the table's 2^(e p), its m0^p and the product
+    assert np.max(np.abs(out - exact) / exact) < 1e-15
