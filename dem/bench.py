@@ -29,7 +29,7 @@ from .host import cpu_model
 from .minimise import fire
 from .packing import box_length_for, random_gas, volume_fraction
 
-BENCH_LAWS = ("hertz_mindlin", "frictionless_hertz", "emulsion")
+BENCH_LAWS = ("hertz_mindlin", "hertz_mindlin_mu_inf", "frictionless_hertz", "emulsion")
 PAPER_LAW = Path(__file__).parent / "data" / "zhang_makse_2005_eq8.json"
 TIME_STEP_FRACTION = 0.1
 MAX_OVERLAP = 0.1
@@ -165,6 +165,8 @@ def bench_law(name):
     """(law, radius m, density kg/m^3) of the paper's materials for a bench law name."""
     if name == "hertz_mindlin":
         return laws.hertz_mindlin(29e9, 0.2, 0.3), 1e-4, 2000.0
+    if name == "hertz_mindlin_mu_inf":  # no Coulomb cap; LAMMPS: xmu = 1e4
+        return laws.hertz_mindlin(29e9, 0.2, math.inf), 1e-4, 2000.0
     if name == "frictionless_hertz":
         return laws.hertz_mindlin(29e9, 0.2, 0.0), 1e-4, 2000.0
     if name == "emulsion":
@@ -315,7 +317,7 @@ def _lammps_side(case, steps, entry, repeat):
     if peer.find_lammps() is None:
         return {"error": "lmp not found (apt-get install -y lammps, or set JAMMING_LAMMPS)"}
     law, name, settled = case["law"], case["name"], case["settled"]
-    if name == "hertz_mindlin":
+    if law.frictional:
         kw = {
             "law": "hertz_mindlin",
             "shear_modulus": 29e9,
@@ -345,7 +347,7 @@ def _lammps_side(case, steps, entry, repeat):
         "loop_time_s": res["loop_time_s"],
         "loop_time_s_all": [r["loop_time_s"] for r in runs],
         "lammps_version": res.get("lammps_version"),
-        "pair_style": "gran/hertz/history" if name == "hertz_mindlin" else "table",
+        "pair_style": "gran/hertz/history" if law.frictional else "table",
         "dem_over_lammps": entry["particle_steps_per_s"] / res["particle_steps_per_s"],
     }
 

@@ -500,7 +500,9 @@ def main(argv=None):
         "above 20000 a tiled packing, N = k^3 m with m >= 2000, e.g. 1000000)",
     )
     p.add_argument(
-        "--law", default="all", choices=("all", "hertz_mindlin", "emulsion", "frictionless_hertz")
+        "--law",
+        default="all",
+        choices=("all", "hertz_mindlin", "hertz_mindlin_mu_inf", "emulsion", "frictionless_hertz"),
     )
     p.add_argument("--steps", type=int, default=None, help="steps timed (default 2e7 / N)")
     p.add_argument(

@@ -661,7 +661,8 @@ def test_vanishing_friction_converges_linearly_to_the_frictionless_path():
 def test_large_friction_converges_to_infinite_friction():
     """The same compression with mu from 0.3 to 1e9 against mu = inf. Measured (stress,
     largest component, relative): 9.5e-3 at mu = 0.3, 7.8e-4 at 10, 1.2e-5 at 1e3, 6.5e-6
-    at 1e6, and bit for bit from 1e9. The convergence is not uniform because Mindlin's
+    at 1e6, and bit for bit from 1e9 (so the mu = inf path, which skips the cap's pass,
+    computes what a cap that never binds does). The convergence is not uniform because Mindlin's
     |F_t| / F_n grows like slip / xi at first touch: measured up to 3.1e6, on a contact of
     xi = 6.8e-8 R, so mu = 1e6 still caps a few new contacts."""
 
