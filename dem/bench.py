@@ -182,9 +182,9 @@ def run_bench(
     ``threads`` lists thread counts (0: all cores). With ``lammps`` the peer runs the same
     settled positions and velocities, time step and steps with as many MPI ranks as threads.
     Each side is timed ``repeat`` times and the best run kept: on a shared two-core machine
-    single runs scatter by +-5 % and more. Our runs go round all laws and thread counts
-    once per repeat, so that a slow spell of the machine falls on all of them alike and
-    the ratios between laws keep.
+    single runs scatter by +-5 % and more (by up to 1.7x on a noisy host). Each repeat goes
+    round all laws and thread counts on our engine and then on LAMMPS, so that a slow spell
+    of the machine falls on all of them alike and the ratios keep.
     """
     n_tile, tiles = tiling(n)
     position1, radius1, box1 = dense_packing(n_tile)
@@ -197,13 +197,17 @@ def run_bench(
             cases.append(
                 _settle(name, law, r, density, position1, radius1, box1, count, skin, tiles)
             )
+    peer_runs = [[] for _ in cases]
     for _ in range(repeat):
         for case in cases:
             _timed_run(case, steps)
+        if lammps:
+            for case, runs in zip(cases, peer_runs):
+                runs.append(_lammps_run(case, steps))
     results = [_entry(case, steps) for case in cases]
     if lammps:
-        for case, entry in zip(cases, results):
-            entry["lammps"] = _lammps_side(case, steps, entry, repeat)
+        for entry, runs in zip(results, peer_runs):
+            entry["lammps"] = _lammps_entry(runs, entry)
     out = {"n_particles": n, "threads": counts[0], "cpu_model": cpu_model(), "results": results}
     first = {}
     for e in results:
@@ -311,12 +315,13 @@ def _entry(case, steps):
     }
 
 
-def _lammps_side(case, steps, entry, repeat):
+def _lammps_run(case, steps):
+    """One timed LAMMPS run of a case's settled state (``{"error": ...}`` without lmp)."""
     from .peers import lammps as peer
 
     if peer.find_lammps() is None:
         return {"error": "lmp not found (apt-get install -y lammps, or set JAMMING_LAMMPS)"}
-    law, name, settled = case["law"], case["name"], case["settled"]
+    law, settled = case["law"], case["settled"]
     if law.frictional:
         kw = {
             "law": "hertz_mindlin",
@@ -326,28 +331,33 @@ def _lammps_side(case, steps, entry, repeat):
         }
     else:  # frictionless: LAMMPS tabulates F(r) of the same power law (pair_style table)
         kw = {"law": "power", "prefactor": law.prefactor, "exponent": law.exponent}
-    runs = [
-        peer.run_lammps(
-            settled.position,
-            settled.radius,
-            settled.box_length,
-            case["density"],
-            n_steps=steps,
-            time_step=case["dt"],
-            ranks=case["threads"],
-            velocity=settled.velocity,
-            **kw,
-        )
-        for _ in range(repeat)
-    ]
+    run = peer.run_lammps(
+        settled.position,
+        settled.radius,
+        settled.box_length,
+        case["density"],
+        n_steps=steps,
+        time_step=case["dt"],
+        ranks=case["threads"],
+        velocity=settled.velocity,
+        **kw,
+    )
+    run["pair_style"] = "gran/hertz/history" if law.frictional else "table"
+    return run
+
+
+def _lammps_entry(runs, entry):
+    """The best of a case's LAMMPS runs, and our rate over it."""
+    if "error" in runs[0]:
+        return runs[0]
     res = max(runs, key=lambda r: r["particle_steps_per_s"])
     return {
-        "ranks": case["threads"],
+        "ranks": entry["threads"],
         "particle_steps_per_s": res["particle_steps_per_s"],
         "loop_time_s": res["loop_time_s"],
         "loop_time_s_all": [r["loop_time_s"] for r in runs],
         "lammps_version": res.get("lammps_version"),
-        "pair_style": "gran/hertz/history" if law.frictional else "table",
+        "pair_style": res["pair_style"],
         "dem_over_lammps": entry["particle_steps_per_s"] / res["particle_steps_per_s"],
     }
 

@@ -5,6 +5,7 @@ import pytest
 
 from dem import bench, measure
 from dem.engine import Engine
+from dem.peers.lammps import find_lammps
 
 
 def test_tiling_picks_the_largest_repeat_of_a_tile_of_at_least_2000():
@@ -37,3 +38,18 @@ def test_a_tiled_frictional_packing_is_the_settled_one_repeated(tmp_path, monkey
     assert 2 * network.n_contacts / copy.n_particles == pytest.approx(
         case["contacts_per_particle"], rel=1e-12
     )
+
+
+@pytest.mark.skipif(find_lammps() is None, reason="LAMMPS (lmp) not installed")
+def test_bench_against_lammps_interleaves_the_repeats(tmp_path, monkeypatch):
+    """Each repeat times our engine and then LAMMPS; the ratio is of the two best runs."""
+    monkeypatch.setenv("JAMMING_CACHE", str(tmp_path))
+    res = bench.run_bench(300, ("frictionless_hertz",), 50, (1,), lammps=True, repeat=2)
+    (entry,) = res["results"]
+    peer = entry["lammps"]
+    assert len(entry["wall_s_all"]) == len(peer["loop_time_s_all"]) == 2
+    assert peer["pair_style"] == "table" and peer["ranks"] == 1
+    assert peer["dem_over_lammps"] == pytest.approx(
+        entry["particle_steps_per_s"] / peer["particle_steps_per_s"], rel=1e-12
+    )
+    assert peer["loop_time_s"] == min(peer["loop_time_s_all"])
