@@ -197,7 +197,9 @@ def cmd_bench(args):
     try:
         sizes = [int(float(n)) for n in args.n.split(",")]
     except ValueError:
-        raise UsageError(f"dem bench --n {args.n}: give particle counts, e.g. 2000,128000,1e6")
+        raise UsageError(
+            f"dem bench --n {args.n}: give particle counts, e.g. 2000,128000,1e6"
+        ) from None
     runs = []
     for n in sizes:
         try:
@@ -246,7 +248,7 @@ def _print_bench(res, repeat):
 def _print_scaling(runs):
     """Particle-steps/s of each law and thread count against N, relative to the first N."""
     sizes = [r["n_particles"] for r in runs]
-    print("scaling: particle-steps/s relative to N = " + f"{sizes[0]}")
+    print(f"scaling: particle-steps/s relative to N = {sizes[0]}")
     print(f"  {'law':20s} {'threads':>7s} " + " ".join(f"{n:>10d}" for n in sizes))
     for k, e in enumerate(runs[0]["results"]):
         rates = [r["results"][k]["particle_steps_per_s"] for r in runs]
