@@ -145,6 +145,9 @@ def test_bench_prints_the_promised_figures(capsys, tmp_path, monkeypatch):
     assert 0 < entry["neighbour_list_build_s"] < entry["wall_s"]
     assert 0 <= entry["unbalanced_force_ratio"] < 0.1
     assert main(["bench", "--repeat", "0"]) == 2
+    assert main(["bench", "--n", "many"]) == 2
+    assert main(["bench", "--n", "100003"]) == 2  # above 20000 only N = k^3 m tiles
+    assert "--n 100003" in capsys.readouterr().err
 
 
 def test_plot_draws_the_time_series(tmp_path, capsys):
