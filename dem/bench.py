@@ -385,6 +385,7 @@ def scene_bench(scene_path, counts=(1, 2), lammps=True, workdir=None):
         time (s) and particle-steps/s. Our wall time excludes the set-up (the gas, the
         first neighbour list, loading the compiled kernels); LAMMPS' is the whole process
         (start, checkpoints, final dumps) and ``loop_s`` its time inside ``run`` commands.
+        ``dem_over_lammps_in_loop``: per count, our rate over LAMMPS' inside its loops.
     """
     import tempfile
 
@@ -439,10 +440,19 @@ def scene_bench(scene_path, counts=(1, 2), lammps=True, workdir=None):
     finally:
         if tmp is not None:
             tmp.cleanup()
+    ratios = {}
+    for count in counts:
+        ours = [r for r in rows if r["count"] == count and r["engine"] == "dem"]
+        peer = [r for r in rows if r["count"] == count and r["engine"] != "dem"]
+        if ours and peer:
+            ratios[count] = (
+                ours[0]["particle_steps_per_s"] / peer[0]["particle_steps_per_s_in_loop"]
+            )
     return {
         "cpu_model": cpu_model(),
         "scene": str(scene_path),
         "n_particles": n,
         "rows": rows,
+        "dem_over_lammps_in_loop": ratios,
         "note": note,
     }

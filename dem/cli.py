@@ -278,6 +278,8 @@ def _scene_bench(args):
             f"{r['particle_steps_per_s']:17.3e} {'' if loop is None else f'{loop:.3e}':>15s}  "
             f"{r['status']}"
         )
+    for count, ratio in res["dem_over_lammps_in_loop"].items():
+        print(f"  dem / LAMMPS (in its run loops), {count} threads / ranks: {ratio:.2f}")
     if res["note"]:
         print(f"  note: {res['note']}")
     return 0

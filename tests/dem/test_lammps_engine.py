@@ -358,6 +358,9 @@ def test_scene_bench_times_both_engines_and_names_the_cpu(tmp_path, capsys):
     for row in (dem_row, lammps_row):
         assert row["count"] == 1 and row["particle_steps_per_s"] > 0
         assert row["particle_steps_per_s"] == pytest.approx(150 * row["steps"] / row["wall_s"])
+    assert res["dem_over_lammps_in_loop"]["1"] == pytest.approx(
+        dem_row["particle_steps_per_s"] / lammps_row["particle_steps_per_s_in_loop"]
+    )
 
 
 def test_dem_run_again_resumes_a_killed_deck(tmp_path, capsys):
