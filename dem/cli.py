@@ -1,5 +1,5 @@
 """Command line: ``dem run``, ``dem study``, ``dem analyze``, ``dem measure``, ``dem export``,
-``dem export-lammps``, ``dem plot``, ``dem bench``, ``dem plan``, ``dem demo``.
+``dem export-lammps``, ``dem plot``, ``dem bench``, ``dem plan``, ``dem trade``, ``dem demo``.
 
 Errors in inputs print one line naming the file, the field and the allowed range, and
 exit with status 2; a blow-up exits with status 3 after saving the last good state.
@@ -17,6 +17,7 @@ from . import __version__
 
 DATA = Path(__file__).parent / "data"
 PRESETS = DATA / "studies"
+TRADES = DATA / "trades"
 
 
 class UsageError(ValueError):
@@ -347,6 +348,38 @@ def cmd_study(args):
     return 0
 
 
+def cmd_trade(args):
+    """``dem trade GRID.toml -o DIR``: every point of a trade grid run as a one-series study
+    per seed, then the table, the Pareto plots and the presets beside them."""
+    from .analysis.trade import write_trade_table
+    from .study.runner import StudyLocked, StudyMismatch
+    from .study.trade import load_trade, run_trade
+
+    grid = load_trade(args.grid or TRADES / "default.toml")
+    unknown = set(args.system or ()) - {s.name for s in grid.systems}
+    if unknown:
+        raise UsageError(
+            f"dem trade --system {' '.join(sorted(unknown))}: not in {grid.source} (systems: "
+            + ", ".join(s.name for s in grid.systems)
+            + ")"
+        )
+    print(
+        f"dem {__version__}: trade grid {grid.name}, {len(grid.systems)} systems x "
+        f"{len(grid.points)} points, seeds {list(grid.seeds)} -> {args.output}",
+        file=sys.stderr,
+    )
+    try:
+        records = run_trade(grid, args.output, args.system, progress=not args.quiet)
+    except (StudyLocked, StudyMismatch) as err:
+        raise UsageError(str(err)) from None
+    if args.system:  # the table needs every system's reference: read every finished run
+        records = run_trade(grid, args.output, None, progress=False, run=False)
+    table = write_trade_table(grid, records, args.output)
+    for path in table["files"].values():
+        print(path)
+    return 0
+
+
 def cmd_plan(args):
     """The forecast of a run or a study before it runs (dem.plan)."""
     from .plan import format_plan, load_plan_input, plan_scene, plan_study
@@ -514,6 +547,21 @@ def main(argv=None):
     )
     p.add_argument("--json", action="store_true", help="print the forecast as one JSON object")
     p.set_defaults(func=cmd_plan)
+
+    p = sub.add_parser(
+        "trade",
+        help="speed against accuracy: a grid of N, rate, schedule, relaxation and time step, "
+        "each point a study, errors against a reference, Pareto plots (docs/trade.md)",
+    )
+    p.add_argument("grid", nargs="?", help="trade grid file (TOML; default: the bundled default)")
+    p.add_argument("-o", "--output", required=True, help="trade directory (resumable)")
+    p.add_argument(
+        "--system",
+        nargs="+",
+        help="run only these systems of the grid (the table is then made of every finished run)",
+    )
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_trade)
 
     p = sub.add_parser("analyze", help="fits, Table I, micromechanics, figures and report")
     p.add_argument("study_dir", help="a study directory written by dem study")

@@ -41,7 +41,7 @@ def run_row(label, synth_kw, fit_kw, box_length_um, seed):
     a0, b0 = truth["attrs"]["area_prefactor"], truth["attrs"]["area_exponent"]
     kw = dict(n_sweeps=40)
     kw.update(fit_kw)
-    t = time.perf_counter()
+    t, cpu = time.perf_counter(), time.process_time()
     from .synth import contact_geometry
 
     c, r, p = truth["centres_um"], truth["sphere_radii_um"], truth["contacts"]
@@ -51,7 +51,11 @@ def run_row(label, synth_kw, fit_kw, box_length_um, seed):
     try:
         r = fit_stack(stack, progress=False, **kw)
     except StackError as exc:
-        row.update(error=str(exc), wall_time_s=time.perf_counter() - t)
+        row.update(
+            error=str(exc),
+            wall_time_s=time.perf_counter() - t,
+            cpu_time_s=time.process_time() - cpu,
+        )
         return row
     fa, fb = r.fit_after, r.fit_before
     row.update(
@@ -64,6 +68,9 @@ def run_row(label, synth_kw, fit_kw, box_length_um, seed):
         b_before=fb.area_exponent if fb else float("nan"),
         b_error_before=(fb.area_exponent - b0) if fb else float("nan"),
         wall_time_s=time.perf_counter() - t,
+        # the process's CPU time (all threads): under other load, wall time stretches, this
+        # does not
+        cpu_time_s=time.process_time() - cpu,
         annealing_s=r.wall_time_s.get("annealing_s", 0.0),
     )
     return row
@@ -405,3 +412,236 @@ def _write_robustness(base, rows, box_length_um, seed, cpu):
         ]
         _markdown_table(fh, cols, rows, error_column=-2)
     return rows, summary
+
+
+# -- the speed-accuracy trade (issue 11) ------------------------------------------------------
+#: the knobs a user of ``emulsion-fit fit`` chooses, one at a time from the default:
+#: (label, knob, synth overrides, fit overrides)
+TRADE_ROWS = [
+    ("default", "default", {}, {}),
+    ("voxels 0.6/0.3/0.3 um", "voxel_size_um", {"voxel_size_um": (0.6, 0.3, 0.3)}, {}),
+    ("voxels 0.3/0.15/0.15 um", "voxel_size_um", {"voxel_size_um": (0.3, 0.15, 0.15)}, {}),
+    ("noise 1 photon/grey, read 4", "noise", {"photons_per_grey": 1.0, "read_noise_grey": 4.0}, {}),
+    ("noise 16 photons/grey", "noise", {"photons_per_grey": 16.0}, {}),
+    ("0 sweeps", "n_sweeps", {}, {"n_sweeps": 0}),
+    ("10 sweeps", "n_sweeps", {}, {"n_sweeps": 10}),
+    ("polish off", "polish_iterations", {}, {"polish_iterations": 0}),
+    ("integral area estimator", "area_estimator", {}, {"area_estimator": "integral"}),
+]
+#: the columns of the trade table (units in the names)
+TRADE_COLUMNS = [
+    "configuration",
+    "knob",
+    "seed",
+    "box_length_um",
+    "voxel_size_um",
+    "photons_per_grey",
+    "read_noise_grey",
+    "n_sweeps",
+    "polish_iterations",
+    "area_estimator",
+    "plant_a",
+    "plant_b",
+    "b",
+    "b_error",
+    "b_ci_halfwidth",
+    "a",
+    "a_rel_error",
+    "n_contacts",
+    "contacts_in_image",
+    "wall_time_s",
+    "cpu_time_s",
+    "annealing_s",
+    "load_average_1min",
+    "jamming_version",
+    "cpu_model",
+    "numba_threads",
+    "error",
+]
+
+
+def trade_row(label, knob, synth_kw, fit_kw, box_length_um, seed):
+    """One fit of the trade: the stack of ``seed`` (a new packing and new noise) imaged with
+    ``synth_kw``, fitted with ``fit_kw``; its knobs, errors and wall time (s, fit only)."""
+    import os
+
+    import numba
+
+    from .pipeline import DEFAULT_OPTIONS
+    from .synth import DEFAULTS
+
+    imaging = dict(DEFAULTS, **synth_kw)
+    fitting = dict(DEFAULT_OPTIONS, **fit_kw)
+    row = run_row(label, synth_kw, fit_kw, box_length_um, seed)
+    row.update(
+        knob=knob,
+        seed=seed,
+        box_length_um=box_length_um,
+        voxel_size_um="/".join(f"{v:g}" for v in imaging["voxel_size_um"]),
+        photons_per_grey=imaging["photons_per_grey"],
+        read_noise_grey=imaging["read_noise_grey"],
+        n_sweeps=fitting["n_sweeps"],
+        polish_iterations=fitting["polish_iterations"],
+        area_estimator=fitting["area_estimator"],
+        jamming_version=__version__,
+        cpu_model=cpu_model(),
+        numba_threads=numba.config.NUMBA_NUM_THREADS,
+        # other processes on the host stretch the wall time: recorded beside it
+        load_average_1min=os.getloadavg()[0],
+    )
+    return row
+
+
+def trade_summary(rows):
+    """Per configuration: the seeds' mean error in b and a, their range, and the wall time.
+
+    Parameters
+    ----------
+    rows : list of dict
+        Rows of :func:`trade_row` (a failed fit has ``error`` and is counted, not averaged).
+
+    Returns
+    -------
+    list of dict
+        ``configuration``, ``knob``, ``seeds``, ``failed``, ``b_error_mean`` and the range
+        ``b_error_low``/``b_error_high``, the same for ``abs_b_error`` and ``a_rel_error``
+        and ``abs_a_rel_error``, and ``wall_time_s_median``/``_low``/``_high`` (s).
+    """
+    out = []
+    for label in dict.fromkeys(r["configuration"] for r in rows):
+        group = [r for r in rows if r["configuration"] == label]
+        good = [r for r in group if not r.get("error")]
+        s = dict(
+            configuration=label,
+            knob=group[0].get("knob", ""),
+            seeds=len(group),
+            failed=len(group) - len(good),
+        )
+        for name, values in (
+            ("b_error", [r["b_error"] for r in good]),
+            ("abs_b_error", [abs(r["b_error"]) for r in good]),
+            ("a_rel_error", [r["a_rel_error"] for r in good]),
+            ("abs_a_rel_error", [abs(r["a_rel_error"]) for r in good]),
+            ("n_contacts", [r["n_contacts"] for r in good]),
+        ):
+            v = np.asarray(values, float)
+            s[f"{name}_mean"] = float(v.mean()) if v.size else math.nan
+            s[f"{name}_low"] = float(v.min()) if v.size else math.nan
+            s[f"{name}_high"] = float(v.max()) if v.size else math.nan
+        for name in ("wall_time_s", "cpu_time_s"):
+            t = np.asarray([r.get(name, math.nan) for r in group], float)
+            s[f"{name}_median"] = float(np.median(t))
+            s[f"{name}_low"], s[f"{name}_high"] = float(t.min()), float(t.max())
+        out.append(s)
+    return out
+
+
+def run_trade(output, box_length_um=20.0, seeds=(1, 2), rows=None, progress=True):
+    """The trade table of ``emulsion-fit bench --trade``: every configuration of
+    :data:`TRADE_ROWS` on the stack of every seed; writes ``OUT.csv`` (one row per fit),
+    ``OUT.md`` (the per-configuration summary) and ``OUT_pareto.png``.
+
+    Rows already in ``OUT.csv`` are kept, so that an interrupted table resumes.
+
+    Parameters
+    ----------
+    output : str
+        The Markdown file (``.md``); the CSV and the plot are written beside it.
+    box_length_um : float
+        Side of the synthetic stacks (um); 20 um stacks take about a quarter of the
+        32 um stack's time.
+    seeds : sequence of int
+        Synthetic stacks (packing and noise); the spread over them is the interval.
+    rows : list, optional
+        Configurations (default :data:`TRADE_ROWS`).
+
+    Returns
+    -------
+    (list of dict, list of dict)
+        The per-fit rows and :func:`trade_summary`.
+    """
+    import os
+
+    from tqdm import tqdm
+
+    base = output[:-3] if output.endswith(".md") else output
+    done = {}
+    if os.path.exists(base + ".csv"):
+        with open(base + ".csv") as fh:
+            for r in csv.DictReader(fh):
+                done[(r["configuration"], int(r["seed"]), float(r["box_length_um"]))] = _typed(r)
+    chosen = TRADE_ROWS if rows is None else rows
+    # seed-major: a table cut short has every configuration of its first seed
+    jobs = [(seed, row) for seed in seeds for row in chosen]
+    results = []
+    for seed, (label, knob, skw, fkw) in tqdm(
+        jobs, desc="emulsion-fit trade", unit="fit", disable=not progress
+    ):
+        key = (label, int(seed), float(box_length_um))
+        row = done.get(key) or trade_row(label, knob, skw, fkw, box_length_um, seed)
+        results.append(row)
+        _write_trade(base, results, box_length_um, seeds)
+    return results, _write_trade(base, results, box_length_um, seeds)
+
+
+def _write_trade(base, rows, box_length_um, seeds):
+    with open(base + ".csv", "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=TRADE_COLUMNS, extrasaction="ignore")
+        w.writeheader()
+        for r in rows:
+            w.writerow(r)
+    summary = trade_summary(rows)
+    cpu = rows[0].get("cpu_model", cpu_model()) if rows else cpu_model()
+    threads = rows[0].get("numba_threads", "") if rows else ""
+    head = (
+        f"emulsion-fit trade (jamming {__version__}; synth stacks of {box_length_um:g} um, "
+        f"planted A_cal = {rows[0]['plant_a']:g} A_mea^{rows[0]['plant_b']:g}; seeds "
+        f"{', '.join(map(str, seeds))}; CPU {cpu}, {threads} numba threads)"
+        if rows
+        else "emulsion-fit trade: no rows"
+    )
+    with open(base + ".md", "w") as fh:
+        fh.write(f"# {head}\n\n")
+        fh.write(
+            "| configuration | seeds | b - b_planted, mean [range] | a / a_planted - 1, mean "
+            "[range] | contacts | wall time (s), median [range] | CPU time (s), median |\n"
+            "|---|---|---|---|---|---|---|\n"
+        )
+        for s in summary:
+            fh.write(
+                f"| {s['configuration']} | {s['seeds'] - s['failed']}"
+                + (f" ({s['failed']} failed)" if s["failed"] else "")
+                + f" | {s['b_error_mean']:+.3f} [{s['b_error_low']:+.3f}, {s['b_error_high']:+.3f}]"
+                f" | {s['a_rel_error_mean']:+.3f} [{s['a_rel_error_low']:+.3f}, "
+                f"{s['a_rel_error_high']:+.3f}] | {s['n_contacts_mean']:.0f} | "
+                f"{s['wall_time_s_median']:.0f} [{s['wall_time_s_low']:.0f}, "
+                f"{s['wall_time_s_high']:.0f}] | {s['cpu_time_s_median']:.0f} |\n"
+            )
+    if rows:
+        from dem.analysis.figures import plot_pareto
+
+        points = [
+            dict(
+                label=s["configuration"],
+                wall_s=s["wall_time_s_median"],
+                wall_s_low=s["wall_time_s_low"],
+                wall_s_high=s["wall_time_s_high"],
+                kind="reference" if s["knob"] == "default" else "grid",
+                errors={
+                    "b": (s["abs_b_error_mean"], s["abs_b_error_low"], s["abs_b_error_high"]),
+                    "a": (
+                        s["abs_a_rel_error_mean"],
+                        s["abs_a_rel_error_low"],
+                        s["abs_a_rel_error_high"],
+                    ),
+                },
+            )
+            for s in summary
+        ]
+        plot_pareto(
+            points,
+            [("b", "|b - b_planted| (1)"), ("a", "|a / a_planted - 1| (1)")],
+            base + "_pareto.png",
+            title=head + "; star: the default; bars: range over seeds",
+        )
+    return summary

@@ -319,6 +319,17 @@ def cmd_plot(args):
 def cmd_bench(args):
     from .bench import run_bench
 
+    if args.trade:
+        from .bench import run_trade
+
+        if args.robustness:
+            raise StackError("bench: --trade and --robustness are two tables; give one")
+        _rows, summary = run_trade(
+            args.output, box_length_um=args.box_length_um or 20.0, seeds=tuple(args.seeds)
+        )
+        print(json.dumps(summary, indent=1))
+        return
+    args.box_length_um = args.box_length_um or 32.0
     if args.robustness:
         from .bench import run_robustness
 
@@ -479,8 +490,21 @@ def build_parser():
     b = sub.add_parser("bench", help="speed-accuracy table (voxel size, noise, sweeps)")
     b.add_argument("output", help="Markdown table to write (.md); a .csv is written beside it")
     b.add_argument("--quick", action="store_true", help="small stacks, a few rows")
-    b.add_argument("--box-length-um", type=_positive("box-length-um"), default=32.0)
+    b.add_argument(
+        "--box-length-um",
+        type=_positive("box-length-um"),
+        help="side of the synthetic stacks (default 32; 20 with --trade)",
+    )
     b.add_argument("--seed", type=int, default=1)
+    b.add_argument(
+        "--trade",
+        action="store_true",
+        help="speed-accuracy trade: voxel size, noise, sweeps, polish, area estimator, one at "
+        "a time from the default, on the stacks of --seeds; CSV, summary and Pareto plot",
+    )
+    b.add_argument(
+        "--seeds", type=int, nargs="+", default=[1, 2], help="stacks of the --trade table"
+    )
     b.add_argument(
         "--robustness",
         action="store_true",

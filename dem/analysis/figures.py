@@ -517,3 +517,129 @@ def plot_pressure_evolution(entries, path):
         )
     _finish(ax, "MD steps since the compression stopped", r"pressure $\sigma$ (Pa)", log="y")
     return _save(fig, path)
+
+
+def pareto_front(cost, error):
+    """Indices of the points no other point beats on both cost and error, cheapest first.
+
+    Parameters
+    ----------
+    cost, error : array_like (n,)
+        Wall time (s) and error of each point; points with a non-finite value are left out.
+
+    Returns
+    -------
+    list of int
+    """
+    cost, error = _array(cost), _array(error)
+    ok = np.flatnonzero(np.isfinite(cost) & np.isfinite(error))
+    front, best = [], math.inf
+    # cheapest first (ties: the smaller error first), then keep each point that improves
+    for k in sorted(ok, key=lambda k: (cost[k], error[k])):
+        if error[k] < best:
+            front.append(int(k))
+            best = error[k]
+    return front
+
+
+def _whole_decades(ax, x, y, forecasts=()):
+    """Log limits on whole decades around the data: the major ticks are then labelled and
+    the minor ones, which overprint each other, need not be."""
+    from matplotlib.ticker import NullFormatter
+
+    x = np.concatenate([x, [w for _, w in forecasts]]) if len(forecasts) else x
+    for values, setter, axis in ((x, ax.set_xlim, ax.xaxis), (y, ax.set_ylim, ax.yaxis)):
+        values = values[values > 0]
+        if values.size:
+            setter(
+                10 ** math.floor(math.log10(values.min())),
+                10 ** math.ceil(math.log10(values.max()) + 1e-9),
+            )
+        axis.set_minor_formatter(NullFormatter())
+
+
+def plot_pareto(points, metrics, path, title="", forecasts=()):
+    """Error against wall time on log axes, one panel per error metric, the Pareto front
+    drawn through the points no other beats on both.
+
+    Parameters
+    ----------
+    points : list of dict
+        Each with ``label``, ``wall_s`` (s), optional ``wall_s_low``/``wall_s_high`` (s, the
+        spread over seeds), ``kind`` (``grid``, ``reference`` or ``preset``) and, for each
+        metric, ``errors[metric] = (value, low, high)``: the absolute error and its spread
+        over seeds (nan where it could not be measured).
+    metrics : list of (str, str)
+        (key in ``errors``, axis label with its unit).
+    path : str or pathlib.Path
+    title : str
+        Printed above the panels (what was run, where, by which version).
+    forecasts : list of (str, float)
+        (label, forecast wall time in s) of configurations not run: a vertical line each,
+        with no error, since none was measured.
+
+    Returns
+    -------
+    pathlib.Path
+    """
+    ncols = min(3, len(metrics))
+    nrows = math.ceil(len(metrics) / ncols)
+    fig, axes = _figure(ncols, nrows, size=(4.6 * ncols, 3.9 * nrows))
+    style = {"grid": ("o", "C0"), "reference": ("*", "C3"), "preset": ("D", "C2")}
+    for ax, (key, ylabel) in zip(axes.flat, metrics):
+        cost = _array([p["wall_s"] for p in points])
+        err = _array([p["errors"].get(key, (math.nan,) * 3)[0] for p in points])
+        # log axes: an error of zero (the reference against itself with one seed; 1e-12 is
+        # round-off of its mean) has no place: such a point is a vertical line instead
+        zero = np.isfinite(err) & (err <= 1e-12)
+        err = np.where(err > 1e-12, err, np.nan)
+        for p, c in zip([p for p, z in zip(points, zero) if z], cost[zero]):
+            ax.axvline(c, color="C3", ls=":", lw=0.8)
+            ax.annotate(
+                f"{p['label']}: error 0",
+                (c, 0.98),
+                rotation=90,
+                va="top",
+                xycoords=("data", "axes fraction"),
+                fontsize=6,
+                color="C3",
+            )
+        for p, c, e in zip(points, cost, err):
+            if not (np.isfinite(c) and np.isfinite(e)):
+                continue
+            marker, colour = style.get(p.get("kind", "grid"), style["grid"])
+            lo, hi = (p["errors"][key][1], p["errors"][key][2])
+            yerr = [[max(e - lo, 0.0)], [max(hi - e, 0.0)]] if np.isfinite([lo, hi]).all() else None
+            xlo, xhi = p.get("wall_s_low", c), p.get("wall_s_high", c)
+            ax.errorbar(
+                [c],
+                [e],
+                yerr=yerr,
+                xerr=[[c - xlo], [xhi - c]],
+                fmt=marker,
+                color=colour,
+                ms=7 if marker == "*" else 5,
+                capsize=2,
+                lw=0.8,
+            )
+            ax.annotate(p["label"], (c, e), fontsize=6, xytext=(3, 3), textcoords="offset points")
+        front = pareto_front(cost, err)
+        if len(front) > 1:
+            ax.step(cost[front], err[front], where="post", color="0.5", lw=0.8, zorder=0)
+        for label, wall in forecasts:
+            ax.axvline(wall, color="C2", ls="--", lw=0.8)
+            ax.annotate(
+                f"{label}: forecast, error not measured",
+                (wall, 0.02),
+                rotation=90,
+                xycoords=("data", "axes fraction"),
+                fontsize=6,
+                color="C2",
+            )
+        _finish(ax, "wall time (s, one worker)", ylabel, log="xy")
+        _whole_decades(ax, cost[np.isfinite(cost)], err[np.isfinite(err)], forecasts)
+    for ax in list(axes.flat)[len(metrics) :]:
+        ax.set_visible(False)
+    if title:
+        fig.suptitle(title, fontsize=8)
+    return _save(fig, path)
