@@ -356,6 +356,12 @@ def cmd_trade(args):
     from .study.trade import load_trade, run_trade
 
     grid = load_trade(args.grid or TRADES / "default.toml")
+    unknown_points = set(args.point or ()) - {p.name for p in grid.points}
+    if unknown_points:
+        raise UsageError(
+            f"dem trade --point {' '.join(sorted(unknown_points))}: not in {grid.source} "
+            "(points: " + ", ".join(p.name for p in grid.points) + ")"
+        )
     unknown = set(args.system or ()) - {s.name for s in grid.systems}
     if unknown:
         raise UsageError(
@@ -369,10 +375,12 @@ def cmd_trade(args):
         file=sys.stderr,
     )
     try:
-        records = run_trade(grid, args.output, args.system, progress=not args.quiet)
+        records = run_trade(
+            grid, args.output, args.system, progress=not args.quiet, only_points=args.point
+        )
     except (StudyLocked, StudyMismatch) as err:
         raise UsageError(str(err)) from None
-    if args.system:  # the table needs every system's reference: read every finished run
+    if args.system or args.point:  # the table needs the references: every finished run
         records = run_trade(grid, args.output, None, progress=False, run=False)
     table = write_trade_table(grid, records, args.output)
     for path in table["files"].values():
@@ -559,6 +567,12 @@ def main(argv=None):
         "--system",
         nargs="+",
         help="run only these systems of the grid (the table is then made of every finished run)",
+    )
+    p.add_argument(
+        "--point",
+        nargs="+",
+        help="run only these points (reference, baseline, N=250, ...): several processes "
+        "can share a grid this way",
     )
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_trade)

@@ -29,6 +29,7 @@ import tomli_w
 import tomllib
 
 from .. import __version__
+from ..protocol import initial_state
 from ..scene import SceneError, _Table, parse_scene
 from .studyfile import load_study
 
@@ -306,8 +307,10 @@ def point_scene(grid: TradeGrid, system: System, point: Point) -> dict:
             "relaxation stage of it)"
         )
     data.setdefault("integrator", {})["time_step_fraction"] = knobs["time_step_fraction"]
-    # the scene's own parser checks every value against its range, named by this point
-    parse_scene(tomli_w.dumps(data), source=where, base_dir=Path(system.scene_path).parent)
+    # the scene's own parser checks every value against its range, named by this point,
+    # and the run's start checks the box against the neighbour reach (too few particles)
+    scene = parse_scene(tomli_w.dumps(data), source=where, base_dir=Path(system.scene_path).parent)
+    initial_state(scene)
     return data
 
 
@@ -353,17 +356,33 @@ def point_directory(out, system: System, point: Point, seed: int) -> Path:
     return Path(out) / system.name / point.name.replace("=", "_") / f"seed{seed}"
 
 
-def runs(grid: TradeGrid, only_systems=None):
+def runs(grid: TradeGrid, only_systems=None, forecast=None, only_points=None):
     """(system, point, seed) of every run, in the order they are run: per system the
-    reference first (every error needs it), then the baseline, then the variations."""
+    reference first (every error needs it), then the baseline, then the variations,
+    cheapest first by ``forecast(system, point)`` (s) if given, so that a grid cut short
+    has measured the most points."""
     out = []
     for system in grid.systems:
         if only_systems and system.name not in only_systems:
             continue
-        for point in grid.points:
+        first, rest = list(grid.points[:2]), list(grid.points[2:])
+        if forecast is not None:
+            rest.sort(key=lambda point: forecast(system, point))
+        for point in first + rest:
+            if only_points and point.name not in only_points:
+                continue
             seeds = grid.reference_seeds if point.name == REFERENCE else grid.seeds
             out += [(system, point, seed) for seed in seeds]
     return out
+
+
+def forecast_s(grid: TradeGrid, system: System, point: Point) -> float:
+    """``dem plan``'s forecast of one run of ``point`` on one worker (s)."""
+    from ..plan import plan_study
+
+    with tempfile.TemporaryDirectory() as tmp:
+        study = point_study(grid, system, point, grid.seeds[0], Path(tmp))
+        return float(plan_study(study, workers=1)["forecast_work_s"])
 
 
 RUN_RECORD = "trade_run.json"
@@ -379,7 +398,9 @@ def _cpu_s() -> float:
     return total
 
 
-def run_trade(grid: TradeGrid, out, only_systems=None, progress=True, run=True) -> list[dict]:
+def run_trade(
+    grid: TradeGrid, out, only_systems=None, progress=True, run=True, only_points=None
+) -> list[dict]:
     """Run (or continue) every point of ``grid`` for every seed in ``out``.
 
     Each run is a one-series ``dem study`` on one worker process; a finished run leaves
@@ -388,6 +409,8 @@ def run_trade(grid: TradeGrid, out, only_systems=None, progress=True, run=True) 
     then counts only the last invocation.
 
     With ``run=False`` nothing is run: the records of the finished runs are returned.
+    ``only_systems`` and ``only_points`` (names) restrict the runs, so that several
+    processes can share a grid (each study directory is locked by the one running it).
 
     Returns
     -------
@@ -404,7 +427,8 @@ def run_trade(grid: TradeGrid, out, only_systems=None, progress=True, run=True) 
     out.mkdir(parents=True, exist_ok=True)
     if run:
         (out / "trade.toml").write_text(grid.text)
-    todo = runs(grid, only_systems)
+    forecast = (lambda s, p: forecast_s(grid, s, p)) if run else None
+    todo = runs(grid, only_systems, forecast, only_points)
     records = []
     bar = tqdm(
         todo, desc=f"dem trade {grid.name}", unit="study", disable=not progress, dynamic_ncols=True
