@@ -460,6 +460,24 @@ TRADE_COLUMNS = [
 ]
 
 
+def trade_knobs(synth_kw, fit_kw) -> dict:
+    """The knob columns of a trade configuration: the generator's and the fit's defaults
+    with the configuration's overrides."""
+    from .pipeline import DEFAULT_OPTIONS
+    from .synth import DEFAULTS
+
+    imaging = dict(DEFAULTS, **synth_kw)
+    fitting = dict(DEFAULT_OPTIONS, **fit_kw)
+    return dict(
+        voxel_size_um="/".join(f"{v:g}" for v in imaging["voxel_size_um"]),
+        photons_per_grey=imaging["photons_per_grey"],
+        read_noise_grey=imaging["read_noise_grey"],
+        n_sweeps=fitting["n_sweeps"],
+        polish_iterations=fitting["polish_iterations"],
+        area_estimator=fitting["area_estimator"],
+    )
+
+
 def trade_row(label, knob, synth_kw, fit_kw, box_length_um, seed):
     """One fit of the trade: the stack of ``seed`` (a new packing and new noise) imaged with
     ``synth_kw``, fitted with ``fit_kw``; its knobs, errors and wall time (s, fit only)."""
@@ -467,22 +485,12 @@ def trade_row(label, knob, synth_kw, fit_kw, box_length_um, seed):
 
     import numba
 
-    from .pipeline import DEFAULT_OPTIONS
-    from .synth import DEFAULTS
-
-    imaging = dict(DEFAULTS, **synth_kw)
-    fitting = dict(DEFAULT_OPTIONS, **fit_kw)
     row = run_row(label, synth_kw, fit_kw, box_length_um, seed)
     row.update(
         knob=knob,
         seed=seed,
         box_length_um=box_length_um,
-        voxel_size_um="/".join(f"{v:g}" for v in imaging["voxel_size_um"]),
-        photons_per_grey=imaging["photons_per_grey"],
-        read_noise_grey=imaging["read_noise_grey"],
-        n_sweeps=fitting["n_sweeps"],
-        polish_iterations=fitting["polish_iterations"],
-        area_estimator=fitting["area_estimator"],
+        **trade_knobs(synth_kw, fit_kw),
         jamming_version=__version__,
         cpu_model=cpu_model(),
         numba_threads=numba.config.NUMBA_NUM_THREADS,
