@@ -187,14 +187,18 @@ class _Table:
                 self.fail(key, self.data[key], "unknown field (see docs/scene.md)")
 
 
+def read_input(path, what) -> str:
+    """The text of an input file; a missing one is a one-line :class:`SceneError`."""
+    try:
+        return Path(path).read_text()
+    except FileNotFoundError:
+        raise SceneError(f"{path}: {what} file not found") from None
+
+
 def load_scene(path) -> Scene:
     """Read and validate a scene file; a law file it names is read relative to it."""
     path = Path(path)
-    try:
-        text = path.read_text()
-    except FileNotFoundError:
-        raise SceneError(f"{path}: scene file not found") from None
-    return parse_scene(text, source=str(path), base_dir=path.parent)
+    return parse_scene(read_input(path, "scene"), source=str(path), base_dir=path.parent)
 
 
 def parse_scene(text, source="<scene>", base_dir=".", law_data=None) -> Scene:

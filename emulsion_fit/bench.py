@@ -380,12 +380,17 @@ def cpu_model():
     return platform.processor() or "unknown"
 
 
-def _write_robustness(base, rows, box_length_um, seed, cpu):
-    with open(base + ".csv", "w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=ROBUSTNESS_COLUMNS, extrasaction="ignore")
+def _write_csv(path, columns, rows):
+    """Rows (dicts) as CSV with ``columns``; other keys are left out."""
+    with open(path, "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=columns, extrasaction="ignore")
         w.writeheader()
         for r in rows:
             w.writerow(r)
+
+
+def _write_robustness(base, rows, box_length_um, seed, cpu):
+    _write_csv(base + ".csv", ROBUSTNESS_COLUMNS, rows)
     summary = robustness_summary(rows)
     with open(base + ".md", "w") as fh:
         fh.write(
@@ -593,11 +598,7 @@ def run_trade(output, box_length_um=20.0, seeds=(1, 2), rows=None, progress=True
 
 
 def _write_trade(base, rows, box_length_um, seeds):
-    with open(base + ".csv", "w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=TRADE_COLUMNS, extrasaction="ignore")
-        w.writeheader()
-        for r in rows:
-            w.writerow(r)
+    _write_csv(base + ".csv", TRADE_COLUMNS, rows)
     summary = trade_summary(rows)
     cpu = rows[0].get("cpu_model", cpu_model()) if rows else cpu_model()
     threads = rows[0].get("numba_threads", "") if rows else ""

@@ -19,7 +19,7 @@ from pathlib import Path
 import tomli_w
 import tomllib
 
-from ..scene import Integrator, Scene, SceneError, _Table, parse_scene
+from ..scene import Integrator, Scene, SceneError, _Table, parse_scene, read_input
 
 FITTED = "fitted"  # law_file value: the law emulsion_fit fits from the study's stack
 
@@ -93,11 +93,7 @@ def _rate_text(rate):
 
 def load_study(path) -> Study:
     path = Path(path)
-    try:
-        text = path.read_text()
-    except FileNotFoundError:
-        raise SceneError(f"{path}: study file not found") from None
-    return parse_study(text, source=str(path), base_dir=path.parent)
+    return parse_study(read_input(path, "study"), source=str(path), base_dir=path.parent)
 
 
 def parse_study(text, source="<study>", base_dir=".") -> Study:

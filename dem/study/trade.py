@@ -30,7 +30,7 @@ import tomllib
 
 from .. import __version__
 from ..protocol import initial_state
-from ..scene import SceneError, _Table, parse_scene
+from ..scene import SceneError, _Table, parse_scene, read_input
 from .studyfile import load_study
 
 #: the knobs of a point, in the order a table lists them
@@ -105,11 +105,7 @@ class TradeGrid:
 def load_trade(path) -> TradeGrid:
     """Read and validate a trade grid file."""
     path = Path(path)
-    try:
-        text = path.read_text()
-    except FileNotFoundError:
-        raise SceneError(f"{path}: trade grid file not found") from None
-    return parse_trade(text, source=str(path), base_dir=path.parent)
+    return parse_trade(read_input(path, "trade grid"), source=str(path), base_dir=path.parent)
 
 
 def _seeds(table, key, default):
@@ -273,6 +269,17 @@ def _text(value) -> str:
     return f"{value:.3g}" if isinstance(value, float) else str(value)
 
 
+def _named(tables, table, name, knob, where) -> dict:
+    """The [TABLE.NAME] table a knob names."""
+    if name not in tables:
+        raise SceneError(
+            f"{where}: {knob} = {name!r}: must name a [{table}.NAME] table ("
+            + ", ".join(map(repr, tables))
+            + ")"
+        )
+    return tables[name]
+
+
 def point_scene(grid: TradeGrid, system: System, point: Point) -> dict:
     """The base scene of ``system`` with the knobs of ``point`` (TOML data)."""
     where = f"{grid.source}: [[system]] {system.name}, point {point.name}"
@@ -280,24 +287,11 @@ def point_scene(grid: TradeGrid, system: System, point: Point) -> dict:
     knobs = point.knobs
     data["particles"]["count"] = knobs["particles"]
     protocol = data["protocol"]
-    schedule = knobs["schedule"]
-    if schedule not in grid.schedules:
-        raise SceneError(
-            f"{where}: schedule = {schedule!r}: must name a [schedules.NAME] table ("
-            + ", ".join(map(repr, grid.schedules))
-            + ")"
-        )
     for key in SCHEDULE_FIELDS:
         protocol.pop(key, None)
-    protocol.update(grid.schedules[schedule])
-    relaxation = knobs["relaxation"]
-    if relaxation not in grid.relaxations:
-        raise SceneError(
-            f"{where}: relaxation = {relaxation!r}: must name a [relaxations.NAME] table ("
-            + ", ".join(map(repr, grid.relaxations))
-            + ")"
-        )
-    protocol.setdefault("relaxation", {}).update(grid.relaxations[relaxation])
+    protocol.update(_named(grid.schedules, "schedules", knobs["schedule"], "schedule", where))
+    relaxation = _named(grid.relaxations, "relaxations", knobs["relaxation"], "relaxation", where)
+    protocol.setdefault("relaxation", {}).update(relaxation)
     method = knobs["relaxation_method"]
     if method not in RELAXATION_METHODS:
         raise SceneError(
