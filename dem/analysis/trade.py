@@ -264,10 +264,11 @@ def place_presets(grid, points: pd.DataFrame, study_knobs: dict, workers=1) -> l
     Returns
     -------
     list of dict
-        One per preset series of a law and friction the grid has: ``preset``, ``series``,
-        ``system``, ``placed`` (``measured`` or ``forecast``), ``point`` (the matching
-        point, if measured), ``wall_time_s`` (s, one worker: measured mean over seeds or
-        ``dem plan``'s forecast) and the knobs.
+        One per series of each preset (every seed): ``preset``, ``series``, ``group``
+        (the series without its seed), ``system`` (the grid's system of that law and
+        friction, "" if none), ``placed`` (``measured`` or ``forecast``), ``point`` (the
+        matching point, if measured), ``wall_time_s`` (s, one worker: the point's mean over
+        seeds, or ``dem plan``'s forecast) and the knobs.
     """
     from ..plan import plan_study
     from ..study.studyfile import load_study
@@ -275,17 +276,17 @@ def place_presets(grid, points: pd.DataFrame, study_knobs: dict, workers=1) -> l
     placed = []
     for preset, path in grid.presets.items():
         study = load_study(path)
-        plan, groups = None, set()
+        plan = None
         for series in study.series:
-            # seeds are pooled: each group of the preset once, by its first seed's series
-            if series.group in groups:
-                continue
-            groups.add(series.group)
             knobs = _knobs_of(series, study.phi_resolution)
-            system = _system_of(grid, knobs)
-            if system is None:
-                continue
-            entry = {"preset": preset, "series": series.key, "system": system, **knobs}
+            system = _system_of(grid, knobs) or ""
+            entry = {
+                "preset": preset,
+                "series": series.key,
+                "group": series.group,
+                "system": system,
+                **knobs,
+            }
             match = [
                 key
                 for key, k in study_knobs.items()
@@ -420,13 +421,13 @@ def plot_trade(grid, points, presets, system, path):
         if len(presets)
         else presets
     )
-    lines = [
-        (
-            f"{r.preset} N={r.n_particles} {r.compression_rate_diameter_per_step:g} D/step",
-            r.wall_time_s,
+    lines = {
+        f"{r.preset} N={r.n_particles} {r.compression_rate_diameter_per_step:g} D/step": (
+            r.wall_time_s
         )
         for r in forecast.itertuples()
-    ]
+    }
+    lines = list(lines.items())
     first = points.iloc[0]
     title = (
         f"dem trade {grid.name}, system {system}: jamming {__version__}, {first.cpu_model}, "
@@ -440,6 +441,8 @@ def _cell(value, lo, hi, digits=3, signed=True):
     if not (isinstance(value, float) and math.isfinite(value)):
         return "-"
     f = f"{{:+.{digits}g}}" if signed else f"{{:.{digits}g}}"
+    # the reference against itself with one seed: round-off of its mean, shown as zero
+    value, lo, hi = (0.0 if abs(v) < 1e-12 else v for v in (value, lo, hi))
     return f"{f.format(value)} [{f.format(lo)}, {f.format(hi)}]"
 
 
@@ -491,16 +494,51 @@ def trade_markdown(grid, points, presets) -> str:
             )
         lines.append("")
     if len(presets):
-        lines += [
-            "## Presets",
-            "",
-            "| preset | series | placed | wall time (s, one worker) | point |",
-            "|---|---|---|---|---|",
-        ]
-        for r in presets.itertuples():
-            how = "measured" if r.placed == "measured" else "dem plan forecast, error not measured"
-            lines.append(
-                f"| {r.preset} | {r.series} | {how} | {r.wall_time_s:.0f} | {r.point or '-'} |"
-            )
-        lines.append("")
+        lines += ["## Presets", ""] + preset_table(points, presets) + [""]
     return "\n".join(lines)
+
+
+def preset_table(points, presets) -> list[str]:
+    """The README's preset table (Markdown lines): per preset and series (seeds pooled),
+    its cost here on one worker and its distance from the reference, measured where a
+    point of the grid has every knob of the series, else ``dem plan``'s forecast and no
+    distance."""
+    lines = [
+        "| preset | series (seeds) | N | wall time here, one worker | phi_c error | Z_c error "
+        "| alpha error | beta error | pressure ratio - 1 |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    from ..plan import _duration
+
+    for (preset, group), g in presets.groupby(["preset", "group"], sort=False):
+        first = g.iloc[0]
+        seeds = len(g)
+        if first.placed == "measured":
+            p = points[(points.system == first.system) & (points.point == first.point)].iloc[0]
+            wall = f"{_duration(first.wall_time_s)} per seed (measured: point {first.point})"
+            errors = [
+                _cell(p[c], p[f"{c}_low"], p[f"{c}_high"], 2)
+                for c in (
+                    "phi_c_error",
+                    "Z_c_error",
+                    "alpha_error",
+                    "beta_error",
+                    "pressure_at_delta_phi_rel_error",
+                )
+            ]
+        else:
+            wall = f"{_duration(first.wall_time_s)} per seed (dem plan forecast)"
+            errors = ["not measured"] * 5
+        lines.append(
+            f"| {preset} | {group} ({seeds}) | {first.n_particles} | {wall} | "
+            + " | ".join(errors)
+            + " |"
+        )
+    for preset, g in presets.groupby("preset", sort=False):
+        measured = g[g.placed == "measured"].wall_time_s.sum()
+        forecast = g[g.placed == "forecast"].wall_time_s.sum()
+        lines.append(
+            f"| **{preset}** | all {len(g)} series | | {_duration(measured + forecast)} of one "
+            f"worker ({_duration(measured)} measured, {_duration(forecast)} forecast) | | | | | |"
+        )
+    return lines
