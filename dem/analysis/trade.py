@@ -72,6 +72,7 @@ def run_estimates(study_dir, phi_above_phi_c) -> dict:
         "n_undecided": len(result["undecided"]),
         "n_failed": len(result["failed"]),
         "flags": "; ".join(result["flags"]),
+        "n_flags": len(result["flags"]),
     }
 
 
@@ -155,6 +156,9 @@ def summarise_points(runs: pd.DataFrame) -> pd.DataFrame:
             "any_wall_time_resumed": bool(g.resumed.any()),
             "packings_mean": float(g.n_packings.mean()),
             "undecided_mean": float(g.n_undecided.mean()),
+            # the analysis' flags (a fit at the edge of its search, an interval the data do
+            # not bound, ...): the estimates are reported, and so is how many seeds had any
+            "seeds_with_fit_flags": int((g.get("n_flags", pd.Series([0])) > 0).sum()),
         }
         for name, unit, kind in QUANTITIES:
             e = g[f"{name}_error"].to_numpy(float)
@@ -456,7 +460,9 @@ def trade_markdown(grid, points, presets) -> str:
         f"Seeds {', '.join(map(str, grid.seeds))} (reference: "
         f"{', '.join(map(str, grid.reference_seeds))}); pressure compared at phi - phi_c = "
         f"{grid.phi_above_phi_c:g}; errors: mean over seeds [range]; wall time per run "
-        "(one series, one seed) on one worker process.",
+        "(one series, one seed) on one worker process, mean [range] over seeds; CPU time "
+        "of the run's processes (the wall time stretches when other processes share the "
+        f"cores: mean load average {points.load_average_1min_mean.mean():.1f}).",
         "",
     ]
     for system, g in points.groupby("system", sort=False):
@@ -470,9 +476,10 @@ def trade_markdown(grid, points, presets) -> str:
             f"beta {ref.beta_mean:.2f}, pressure at +{grid.phi_above_phi_c:g} "
             f"{ref.pressure_at_delta_phi_Pa_mean:.3g} Pa (means over its seeds).",
             "",
-            "| point | N | D/step | wall time (s) | phi_c error | Z_c error | alpha error "
-            "| beta error | pressure ratio - 1 | packings (undecided) |",
-            "|---|---|---|---|---|---|---|---|---|---|",
+            "| point | N | D/step | wall time (s) | CPU time (s) | phi_c error | Z_c error "
+            "| alpha error | beta error | pressure ratio - 1 | packings (undecided) "
+            "| seeds flagged |",
+            "|---|---|---|---|---|---|---|---|---|---|---|---|",
         ]
         for _, p in g.iterrows():
             cells = [
@@ -489,8 +496,10 @@ def trade_markdown(grid, points, presets) -> str:
             lines.append(
                 f"| {p.point} | {p.n_particles} | {p.compression_rate_diameter_per_step:g} | "
                 f"{wall}{' (resumed)' if p.any_wall_time_resumed else ''} | "
+                f"{p.cpu_time_s_mean:.0f} | "
                 + " | ".join(cells)
-                + f" | {p.packings_mean:.0f} ({p.undecided_mean:.1f}) |"
+                + f" | {p.packings_mean:.0f} ({p.undecided_mean:.1f}) | "
+                f"{p.seeds_with_fit_flags} of {len(p.seeds.split())} |"
             )
         lines.append("")
     if len(presets):
