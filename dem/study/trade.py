@@ -415,7 +415,7 @@ def run_trade(
     from tqdm import tqdm
 
     from ..host import cpu_model
-    from .runner import run_study
+    from .runner import StudyLocked, run_study
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -440,7 +440,11 @@ def run_trade(
         study = point_study(grid, system, point, seed, directory)
         load = os.getloadavg()[0]
         t0, cpu0 = time.perf_counter(), _cpu_s()
-        result = run_study(study, directory, workers=1, progress=False)
+        try:
+            result = run_study(study, directory, workers=1, progress=False)
+        except StudyLocked:
+            # another process sharing the grid runs this one; its record will be there
+            continue
         record = {
             "system": system.name,
             "point": point.name,
