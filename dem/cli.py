@@ -375,13 +375,16 @@ def cmd_trade(args):
         file=sys.stderr,
     )
     try:
-        records = run_trade(
-            grid, args.output, args.system, progress=not args.quiet, only_points=args.point
-        )
+        if not args.table_only:
+            run_trade(
+                grid, args.output, args.system, progress=not args.quiet, only_points=args.point
+            )
     except (StudyLocked, StudyMismatch) as err:
         raise UsageError(str(err)) from None
-    if args.system or args.point:  # the table needs the references: every finished run
-        records = run_trade(grid, args.output, None, progress=False, run=False)
+    # the table needs every system's reference: it is made of every finished run
+    records = run_trade(grid, args.output, None, progress=False, run=False)
+    if not records:
+        raise UsageError(f"dem trade: {args.output} holds no finished run of {grid.source}")
     table = write_trade_table(grid, records, args.output)
     for path in table["files"].values():
         print(path)
@@ -573,6 +576,11 @@ def main(argv=None):
         nargs="+",
         help="run only these points (reference, baseline, N=250, ...): several processes "
         "can share a grid this way",
+    )
+    p.add_argument(
+        "--table-only",
+        action="store_true",
+        help="run nothing: write the table and plots of the runs finished so far",
     )
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_trade)
