@@ -549,7 +549,7 @@ def trade_summary(rows):
     return out
 
 
-def run_trade(output, box_length_um=20.0, seeds=(1, 2), rows=None, progress=True):
+def run_trade(output, box_length_um=20.0, seeds=(1, 2), rows=None, progress=True, run=True):
     """The trade table of ``emulsion-fit bench --trade``: every configuration of
     :data:`TRADE_ROWS` on the stack of every seed; writes ``OUT.csv`` (one row per fit),
     ``OUT.md`` (the per-configuration summary) and ``OUT_pareto.png``.
@@ -567,6 +567,8 @@ def run_trade(output, box_length_um=20.0, seeds=(1, 2), rows=None, progress=True
         Synthetic stacks (packing and noise); the spread over them is the interval.
     rows : list, optional
         Configurations (default :data:`TRADE_ROWS`).
+    run : bool
+        False: fit nothing; the table of the fits already in ``OUT.csv``.
 
     Returns
     -------
@@ -591,6 +593,8 @@ def run_trade(output, box_length_um=20.0, seeds=(1, 2), rows=None, progress=True
         jobs, desc="emulsion-fit trade", unit="fit", disable=not progress
     ):
         key = (label, int(seed), float(box_length_um))
+        if key not in done and not run:
+            continue
         row = done.get(key) or trade_row(label, knob, skw, fkw, box_length_um, seed)
         results.append(row)
         _write_trade(base, results, box_length_um, seeds)
