@@ -636,9 +636,10 @@ def _write_trade(base, rows, box_length_um, seeds):
         points = [
             dict(
                 label=s["configuration"],
-                wall_s=s["wall_time_s_median"],
-                wall_s_low=s["wall_time_s_low"],
-                wall_s_high=s["wall_time_s_high"],
+                # CPU time: the wall time also counts what other processes took
+                cost_s=s["cpu_time_s_median"],
+                cost_s_low=s["cpu_time_s_low"],
+                cost_s_high=s["cpu_time_s_high"],
                 kind="reference" if s["knob"] == "default" else "grid",
                 errors={
                     "b": (s["abs_b_error_mean"], s["abs_b_error_low"], s["abs_b_error_high"]),
@@ -656,5 +657,6 @@ def _write_trade(base, rows, box_length_um, seeds):
             [("b", "|b - b_planted| (1)"), ("a", "|a / a_planted - 1| (1)")],
             base + "_pareto.png",
             title=head + "; star: the default; bars: range over seeds",
+            cost_label="CPU time of the fit (s, median over seeds)",
         )
     return summary

@@ -558,14 +558,16 @@ def _whole_decades(ax, x, y, forecasts=()):
         axis.set_minor_formatter(NullFormatter())
 
 
-def plot_pareto(points, metrics, path, title="", forecasts=()):
-    """Error against wall time on log axes, one panel per error metric, the Pareto front
-    drawn through the points no other beats on both.
+def plot_pareto(
+    points, metrics, path, title="", forecasts=(), cost_label="CPU time of one worker (s)"
+):
+    """Error against cost (a time) on log axes, one panel per error metric, the Pareto
+    front drawn through the points no other beats on both.
 
     Parameters
     ----------
     points : list of dict
-        Each with ``label``, ``wall_s`` (s), optional ``wall_s_low``/``wall_s_high`` (s, the
+        Each with ``label``, ``cost_s`` (s), optional ``cost_s_low``/``cost_s_high`` (s, the
         spread over seeds), ``kind`` (``grid``, ``reference`` or ``preset``) and, for each
         metric, ``errors[metric] = (value, low, high)``: the absolute error and its spread
         over seeds (nan where it could not be measured).
@@ -575,8 +577,10 @@ def plot_pareto(points, metrics, path, title="", forecasts=()):
     title : str
         Printed above the panels (what was run, where, by which version).
     forecasts : list of (str, float)
-        (label, forecast wall time in s) of configurations not run: a vertical line each,
-        with no error, since none was measured.
+        (label, forecast time in s) of configurations not run: a vertical line each, with
+        no error, since none was measured.
+    cost_label : str
+        The x axis' label, with its unit.
 
     Returns
     -------
@@ -587,7 +591,7 @@ def plot_pareto(points, metrics, path, title="", forecasts=()):
     fig, axes = _figure(ncols, nrows, size=(4.6 * ncols, 3.9 * nrows))
     style = {"grid": ("o", "C0"), "reference": ("*", "C3"), "preset": ("D", "C2")}
     for ax, (key, ylabel) in zip(axes.flat, metrics):
-        cost = _array([p["wall_s"] for p in points])
+        cost = _array([p["cost_s"] for p in points])
         err = _array([p["errors"].get(key, (math.nan,) * 3)[0] for p in points])
         # log axes: an error of zero (the reference against itself with one seed; 1e-12 is
         # round-off of its mean) has no place: such a point is a vertical line instead
@@ -610,7 +614,7 @@ def plot_pareto(points, metrics, path, title="", forecasts=()):
             marker, colour = style.get(p.get("kind", "grid"), style["grid"])
             lo, hi = (p["errors"][key][1], p["errors"][key][2])
             yerr = [[max(e - lo, 0.0)], [max(hi - e, 0.0)]] if np.isfinite([lo, hi]).all() else None
-            xlo, xhi = p.get("wall_s_low", c), p.get("wall_s_high", c)
+            xlo, xhi = p.get("cost_s_low", c), p.get("cost_s_high", c)
             ax.errorbar(
                 [c],
                 [e],
@@ -636,7 +640,7 @@ def plot_pareto(points, metrics, path, title="", forecasts=()):
                 fontsize=6,
                 color="C2",
             )
-        _finish(ax, "wall time (s, one worker)", ylabel, log="xy")
+        _finish(ax, cost_label, ylabel, log="xy")
         _whole_decades(ax, cost[np.isfinite(cost)], err[np.isfinite(err)], forecasts)
     for ax in list(axes.flat)[len(metrics) :]:
         ax.set_visible(False)

@@ -149,6 +149,8 @@ def summarise_points(runs: pd.DataFrame) -> pd.DataFrame:
             "wall_time_s_high": float(g.wall_s.max()),
             # records written before CPU time and load were kept have neither: nan
             "cpu_time_s_mean": float(g.get("cpu_s", pd.Series([math.nan])).mean()),
+            "cpu_time_s_low": float(g.get("cpu_s", pd.Series([math.nan])).min()),
+            "cpu_time_s_high": float(g.get("cpu_s", pd.Series([math.nan])).max()),
             "load_average_1min_mean": float(
                 g.get("load_average_1min_start", pd.Series([math.nan])).mean() / 2
                 + g.get("load_average_1min_end", pd.Series([math.nan])).mean() / 2
@@ -271,8 +273,9 @@ def place_presets(grid, points: pd.DataFrame, study_knobs: dict, workers=1) -> l
         One per series of each preset (every seed): ``preset``, ``series``, ``group``
         (the series without its seed), ``system`` (the grid's system of that law and
         friction, "" if none), ``placed`` (``measured`` or ``forecast``), ``point`` (the
-        matching point, if measured), ``wall_time_s`` (s, one worker: the point's mean over
-        seeds, or ``dem plan``'s forecast) and the knobs.
+        matching point, if measured), ``cost_s`` (s, one worker: the point's CPU time,
+        mean over seeds, or ``dem plan``'s forecast of the wall time of an idle worker),
+        ``wall_time_s`` (the point's, nan if forecast) and the knobs.
     """
     from ..plan import plan_study
     from ..study.studyfile import load_study
@@ -301,13 +304,17 @@ def place_presets(grid, points: pd.DataFrame, study_knobs: dict, workers=1) -> l
                 entry.update(
                     placed="measured",
                     point=match[0][1],
+                    cost_s=float(row.cpu_time_s_mean.iloc[0]),
                     wall_time_s=float(row.wall_time_s_mean.iloc[0]),
                 )
             else:
                 if plan is None:
                     plan = {r["series"]: r for r in plan_study(study, workers=workers)["series"]}
                 entry.update(
-                    placed="forecast", point="", wall_time_s=float(plan[series.key]["work_s"])
+                    placed="forecast",
+                    point="",
+                    cost_s=float(plan[series.key]["work_s"]),
+                    wall_time_s=math.nan,
                 )
             placed.append(entry)
     return placed
@@ -413,9 +420,11 @@ def plot_trade(grid, points, presets, system, path):
         entries.append(
             {
                 "label": p.point + (f" (= {', '.join(names)})" if names else ""),
-                "wall_s": p.wall_time_s_mean,
-                "wall_s_low": p.wall_time_s_low,
-                "wall_s_high": p.wall_time_s_high,
+                # CPU time: on this shared machine the wall time also counts the periods
+                # other processes held the cores (or had ours stopped)
+                "cost_s": p.cpu_time_s_mean,
+                "cost_s_low": p.cpu_time_s_low,
+                "cost_s_high": p.cpu_time_s_high,
                 "kind": "reference" if p.point == REFERENCE else ("preset" if names else "grid"),
                 "errors": errors,
             }
@@ -426,9 +435,7 @@ def plot_trade(grid, points, presets, system, path):
         else presets
     )
     lines = {
-        f"{r.preset} N={r.n_particles} {r.compression_rate_diameter_per_step:g} D/step": (
-            r.wall_time_s
-        )
+        f"{r.preset} N={r.n_particles} {r.compression_rate_diameter_per_step:g} D/step": (r.cost_s)
         for r in forecast.itertuples()
     }
     lines = list(lines.items())
@@ -513,7 +520,7 @@ def preset_table(points, presets) -> list[str]:
     point of the grid has every knob of the series, else ``dem plan``'s forecast and no
     distance."""
     lines = [
-        "| preset | series (seeds) | N | wall time here, one worker | phi_c error | Z_c error "
+        "| preset | series (seeds) | N | cost here, one worker | phi_c error | Z_c error "
         "| alpha error | beta error | pressure ratio - 1 |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
@@ -524,7 +531,7 @@ def preset_table(points, presets) -> list[str]:
         seeds = len(g)
         if first.placed == "measured":
             p = points[(points.system == first.system) & (points.point == first.point)].iloc[0]
-            wall = f"{_duration(first.wall_time_s)} per seed (measured: point {first.point})"
+            wall = f"{_duration(first.cost_s)} per seed (measured: point {first.point})"
             errors = [
                 _cell(p[c], p[f"{c}_low"], p[f"{c}_high"], 2)
                 for c in (
@@ -536,7 +543,7 @@ def preset_table(points, presets) -> list[str]:
                 )
             ]
         else:
-            wall = f"{_duration(first.wall_time_s)} per seed (dem plan forecast)"
+            wall = f"{_duration(first.cost_s)} per seed (dem plan forecast)"
             errors = ["not measured"] * 5
         lines.append(
             f"| {preset} | {group} ({seeds}) | {first.n_particles} | {wall} | "
@@ -544,8 +551,8 @@ def preset_table(points, presets) -> list[str]:
             + " |"
         )
     for preset, g in presets.groupby("preset", sort=False):
-        measured = g[g.placed == "measured"].wall_time_s.sum()
-        forecast = g[g.placed == "forecast"].wall_time_s.sum()
+        measured = g[g.placed == "measured"].cost_s.sum()
+        forecast = g[g.placed == "forecast"].cost_s.sum()
         lines.append(
             f"| **{preset}** | all {len(g)} series | | {_duration(measured + forecast)} of one "
             f"worker ({_duration(measured)} measured, {_duration(forecast)} forecast) | | | | | |"
