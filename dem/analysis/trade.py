@@ -275,7 +275,8 @@ def place_presets(grid, points: pd.DataFrame, study_knobs: dict, workers=1) -> l
         friction, "" if none), ``placed`` (``measured`` or ``forecast``), ``point`` (the
         matching point, if measured), ``cost_s`` (s, one worker: the point's CPU time,
         mean over seeds, or ``dem plan``'s forecast of the wall time of an idle worker),
-        ``wall_time_s`` (the point's, nan if forecast) and the knobs.
+        ``wall_time_s`` (the point's, nan if forecast), ``forecast_s`` (``dem plan``'s, for
+        every series) and the knobs.
     """
     from ..plan import plan_study
     from ..study.studyfile import load_study
@@ -283,7 +284,9 @@ def place_presets(grid, points: pd.DataFrame, study_knobs: dict, workers=1) -> l
     placed = []
     for preset, path in grid.presets.items():
         study = load_study(path)
-        plan = None
+        # the forecast of every series, measured or not: beside a measured one it shows
+        # how far the forecast lies from the measurement on this machine
+        plan = {r["series"]: r for r in plan_study(study, workers=workers)["series"]}
         for series in study.series:
             knobs = _knobs_of(series, study.phi_resolution)
             system = _system_of(grid, knobs) or ""
@@ -292,6 +295,7 @@ def place_presets(grid, points: pd.DataFrame, study_knobs: dict, workers=1) -> l
                 "series": series.key,
                 "group": series.group,
                 "system": system,
+                "forecast_s": float(plan[series.key]["work_s"]),
                 **knobs,
             }
             match = [
@@ -308,13 +312,8 @@ def place_presets(grid, points: pd.DataFrame, study_knobs: dict, workers=1) -> l
                     wall_time_s=float(row.wall_time_s_mean.iloc[0]),
                 )
             else:
-                if plan is None:
-                    plan = {r["series"]: r for r in plan_study(study, workers=workers)["series"]}
                 entry.update(
-                    placed="forecast",
-                    point="",
-                    cost_s=float(plan[series.key]["work_s"]),
-                    wall_time_s=math.nan,
+                    placed="forecast", point="", cost_s=entry["forecast_s"], wall_time_s=math.nan
                 )
             placed.append(entry)
     return placed
@@ -473,16 +472,20 @@ def trade_markdown(grid, points, presets) -> str:
         "",
     ]
     for system, g in points.groupby("system", sort=False):
-        ref = g[g.point == REFERENCE].iloc[0]
+        lines += [f"## {system}", ""]
+        if not (g.point == REFERENCE).any():
+            lines += ["The reference has not finished: no errors are computed.", ""]
+        else:
+            ref = g[g.point == REFERENCE].iloc[0]
+            lines += [
+                f"Reference: N = {ref.n_particles}, {ref.compression_rate_diameter_per_step:g} "
+                f"D/step, relaxation {ref.relaxation}, dt = {ref.time_step_fraction:g} t_c: "
+                f"phi_c {ref.phi_c_mean:.4f}, Z_c {ref.Z_c_mean:.2f}, alpha {ref.alpha_mean:.2f}, "
+                f"beta {ref.beta_mean:.2f}, pressure at +{grid.phi_above_phi_c:g} "
+                f"{ref.pressure_at_delta_phi_Pa_mean:.3g} Pa (means over its seeds).",
+                "",
+            ]
         lines += [
-            f"## {system}",
-            "",
-            f"Reference: N = {ref.n_particles}, {ref.compression_rate_diameter_per_step:g} "
-            f"D/step, relaxation {ref.relaxation}, dt = {ref.time_step_fraction:g} t_c: "
-            f"phi_c {ref.phi_c_mean:.4f}, Z_c {ref.Z_c_mean:.2f}, alpha {ref.alpha_mean:.2f}, "
-            f"beta {ref.beta_mean:.2f}, pressure at +{grid.phi_above_phi_c:g} "
-            f"{ref.pressure_at_delta_phi_Pa_mean:.3g} Pa (means over its seeds).",
-            "",
             "| point | N | D/step | wall time (s) | CPU time (s) | phi_c error | Z_c error "
             "| alpha error | beta error | pressure ratio - 1 | packings (undecided) "
             "| seeds flagged |",
@@ -531,7 +534,10 @@ def preset_table(points, presets) -> list[str]:
         seeds = len(g)
         if first.placed == "measured":
             p = points[(points.system == first.system) & (points.point == first.point)].iloc[0]
-            wall = f"{_duration(first.cost_s)} per seed (measured: point {first.point})"
+            wall = (
+                f"{_duration(first.cost_s)} CPU per seed (measured: point {first.point}; "
+                f"dem plan forecast {_duration(first.forecast_s)})"
+            )
             errors = [
                 _cell(p[c], p[f"{c}_low"], p[f"{c}_high"], 2)
                 for c in (
