@@ -645,5 +645,7 @@ def plot_pareto(
     for ax in list(axes.flat)[len(metrics) :]:
         ax.set_visible(False)
     if title:
-        fig.suptitle(title, fontsize=8)
+        import textwrap
+
+        fig.suptitle("\n".join(textwrap.wrap(title, 60 * ncols)), fontsize=8)
     return _save(fig, path)
