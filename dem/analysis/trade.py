@@ -158,6 +158,8 @@ def summarise_points(runs: pd.DataFrame) -> pd.DataFrame:
             "any_wall_time_resumed": bool(g.resumed.any()),
             "packings_mean": float(g.n_packings.mean()),
             "undecided_mean": float(g.n_undecided.mean()),
+            "phi_c_bracket_low_mean": float(g.phi_c_bracket_low.mean()),
+            "phi_c_bracket_high_mean": float(g.phi_c_bracket_high.mean()),
             # the analysis' flags (a fit at the edge of its search, an interval the data do
             # not bound, ...): the estimates are reported, and so is how many seeds had any
             "seeds_with_fit_flags": int((g.get("n_flags", pd.Series([0])) > 0).sum()),
@@ -166,11 +168,12 @@ def summarise_points(runs: pd.DataFrame) -> pd.DataFrame:
             e = g[f"{name}_error"].to_numpy(float)
             ok = e[np.isfinite(e)]
             column = _error_column(name, unit, kind)
-            row[f"{name}_{unit}_mean" if unit != "1" else f"{name}_mean"] = (
-                float(np.nanmean(g[name].to_numpy(float)))
-                if np.isfinite(g[name].to_numpy(float)).any()
-                else math.nan
-            )
+            estimate = g[name].to_numpy(float)
+            estimate = estimate[np.isfinite(estimate)]
+            stem = f"{name}_{unit}" if unit != "1" else name
+            row[f"{stem}_mean"] = float(estimate.mean()) if estimate.size else math.nan
+            row[f"{stem}_low"] = float(estimate.min()) if estimate.size else math.nan
+            row[f"{stem}_high"] = float(estimate.max()) if estimate.size else math.nan
             row[column] = float(ok.mean()) if ok.size else math.nan
             row[f"{column}_low"] = float(ok.min()) if ok.size else math.nan
             row[f"{column}_high"] = float(ok.max()) if ok.size else math.nan
@@ -510,6 +513,25 @@ def trade_markdown(grid, points, presets) -> str:
                 + " | ".join(cells)
                 + f" | {p.packings_mean:.0f} ({p.undecided_mean:.1f}) | "
                 f"{p.seeds_with_fit_flags} of {len(p.seeds.split())} |"
+            )
+        lines += [
+            "",
+            "The estimates (mean [range] over seeds; phi_c and alpha from the pressure fit, "
+            "Z_c and beta with rattlers removed, the pressure from each run's fit):",
+            "",
+            "| point | phi_c | Z_c | alpha | beta | pressure at phi_c + "
+            f"{grid.phi_above_phi_c:g} (Pa) | phi_c bracket (seed means) |",
+            "|---|---|---|---|---|---|---|",
+        ]
+        for _, p in g.iterrows():
+            cells = [
+                _cell(p[f"{stem}_mean"], p[f"{stem}_low"], p[f"{stem}_high"], 4, False)
+                for stem in ("phi_c", "Z_c", "alpha", "beta", "pressure_at_delta_phi_Pa")
+            ]
+            lines.append(
+                f"| {p.point} | "
+                + " | ".join(cells)
+                + f" | [{p.phi_c_bracket_low_mean:.4f}, {p.phi_c_bracket_high_mean:.4f}] |"
             )
         lines.append("")
     if len(presets):
