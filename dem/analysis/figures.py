@@ -547,7 +547,7 @@ def _whole_decades(ax, x, y, forecasts=()):
     the minor ones, which overprint each other, need not be."""
     from matplotlib.ticker import NullFormatter
 
-    x = np.concatenate([x, [w for _, w in forecasts]]) if len(forecasts) else x
+    x = np.concatenate([x, [w for f in forecasts for w in f[1:]]]) if len(forecasts) else x
     for values, setter, axis in ((x, ax.set_xlim, ax.xaxis), (y, ax.set_ylim, ax.yaxis)):
         values = values[values > 0]
         if values.size:
@@ -576,9 +576,9 @@ def plot_pareto(
     path : str or pathlib.Path
     title : str
         Printed above the panels (what was run, where, by which version).
-    forecasts : list of (str, float)
-        (label, forecast time in s) of configurations not run: a vertical line each, with
-        no error, since none was measured.
+    forecasts : list of (str, float, float)
+        (label, lowest and highest forecast time in s) of configurations not run: a band
+        each, with no error, since none was measured.
     cost_label : str
         The x axis' label, with its unit.
 
@@ -630,17 +630,18 @@ def plot_pareto(
         front = pareto_front(cost, err)
         if len(front) > 1:
             ax.step(cost[front], err[front], where="post", color="0.5", lw=0.8, zorder=0)
-        for label, wall in forecasts:
-            ax.axvline(wall, color="C2", ls="--", lw=0.8)
+        for label, low, high in forecasts:
+            ax.axvspan(low, high * 1.02, color="C2", alpha=0.25, lw=0)
             ax.annotate(
                 f"{label}: forecast, error not measured",
-                (wall, 0.02),
+                (low, 0.02),
                 rotation=90,
                 xycoords=("data", "axes fraction"),
                 fontsize=6,
                 color="C2",
             )
-        _finish(ax, cost_label, ylabel, log="xy")
+        _finish(ax, cost_label, ylabel, log="xy", empty="no error measured")
+        ax.set_xscale("log")  # forecasts are bands, not lines: the axis is log without them
         _whole_decades(ax, cost[np.isfinite(cost)], err[np.isfinite(err)], forecasts)
     for ax in list(axes.flat)[len(metrics) :]:
         ax.set_visible(False)

@@ -436,11 +436,15 @@ def plot_trade(grid, points, presets, system, path):
         if len(presets)
         else presets
     )
-    lines = {
-        f"{r.preset} N={r.n_particles} {r.compression_rate_diameter_per_step:g} D/step": (r.cost_s)
-        for r in forecast.itertuples()
-    }
-    lines = list(lines.items())
+    # one band per preset: its series of this system, lowest to highest forecast
+    lines = [
+        (
+            f"{preset} (N = {g.n_particles.iloc[0]}, {g.group.nunique()} series)",
+            float(g.cost_s.min()),
+            float(g.cost_s.max()),
+        )
+        for preset, g in forecast.groupby("preset", sort=False)
+    ]
     first = points.iloc[0]
     title = (
         f"dem trade {grid.name}, system {system}: jamming {__version__}, {first.cpu_model}, "
