@@ -540,14 +540,16 @@ def trade_markdown(grid, points, presets) -> str:
         lines.append("")
     if len(presets):
         lines += ["## Presets", ""] + preset_table(points, presets) + [""]
+        lines += ["## Presets (brief, for the README)", ""]
+        lines += preset_table(points, presets, brief=True) + [""]
     return "\n".join(lines)
 
 
-def preset_table(points, presets) -> list[str]:
-    """The README's preset table (Markdown lines): per preset and series (seeds pooled),
-    its cost here on one worker and its distance from the reference, measured where a
-    point of the grid has every knob of the series, else ``dem plan``'s forecast and no
-    distance."""
+def preset_table(points, presets, brief=False) -> list[str]:
+    """The preset table (Markdown lines): per preset and series (seeds pooled), its cost
+    here on one worker and its distance from the reference, measured where a point of the
+    grid has every knob of the series, else ``dem plan``'s forecast and no distance; then
+    each preset's total. ``brief`` (the README's): the measured series and the totals."""
     lines = [
         "| preset | series (seeds) | N | cost here, one worker | phi_c error | Z_c error "
         "| alpha error | beta error | pressure ratio - 1 |",
@@ -557,6 +559,8 @@ def preset_table(points, presets) -> list[str]:
 
     for (preset, group), g in presets.groupby(["preset", "group"], sort=False):
         first = g.iloc[0]
+        if brief and first.placed != "measured":
+            continue
         seeds = len(g)
         if first.placed == "measured":
             p = points[(points.system == first.system) & (points.point == first.point)].iloc[0]
@@ -586,7 +590,8 @@ def preset_table(points, presets) -> list[str]:
         measured = g[g.placed == "measured"].cost_s.sum()
         forecast = g[g.placed == "forecast"].cost_s.sum()
         lines.append(
-            f"| **{preset}** | all {len(g)} series | | {_duration(measured + forecast)} of one "
+            f"| **{preset}** | all {len(g)} series | {g.n_particles.iloc[0]} | "
+            f"{_duration(measured + forecast)} of one "
             f"worker ({_duration(measured)} measured, {_duration(forecast)} forecast) | | | | | |"
         )
     return lines
