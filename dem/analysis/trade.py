@@ -136,6 +136,7 @@ def summarise_points(runs: pd.DataFrame) -> pd.DataFrame:
     pandas.DataFrame
     """
     rows = []
+    nan_column = pd.Series([math.nan])  # a column runs of older records lack
     for (system, point), g in runs.groupby(["system", "point"], sort=False):
         first = g.iloc[0]
         row = {
@@ -158,8 +159,8 @@ def summarise_points(runs: pd.DataFrame) -> pd.DataFrame:
             "any_wall_time_resumed": bool(g.resumed.any()),
             "packings_mean": float(g.n_packings.mean()),
             "undecided_mean": float(g.n_undecided.mean()),
-            "phi_c_bracket_low_mean": float(g.phi_c_bracket_low.mean()),
-            "phi_c_bracket_high_mean": float(g.phi_c_bracket_high.mean()),
+            "phi_c_bracket_low_mean": float(g.get("phi_c_bracket_low", nan_column).mean()),
+            "phi_c_bracket_high_mean": float(g.get("phi_c_bracket_high", nan_column).mean()),
             # the analysis' flags (a fit at the edge of its search, an interval the data do
             # not bound, ...): the estimates are reported, and so is how many seeds had any
             "seeds_with_fit_flags": int((g.get("n_flags", pd.Series([0])) > 0).sum()),
@@ -443,7 +444,7 @@ def plot_trade(grid, points, presets, system, path):
             float(g.cost_s.min()),
             float(g.cost_s.max()),
         )
-        for preset, g in forecast.groupby("preset", sort=False)
+        for preset, g in (forecast.groupby("preset", sort=False) if len(forecast) else ())
     ]
     first = points.iloc[0]
     title = (
