@@ -464,6 +464,12 @@ def _cell(value, lo, hi, digits=3, signed=True):
     return f"{f.format(value)} [{f.format(lo)}, {f.format(hi)}]"
 
 
+def _error_cells(point) -> list[str]:
+    """A point's errors, mean [range] over seeds, as table cells."""
+    columns = [_error_column(name, unit, kind) for name, unit, kind in QUANTITIES]
+    return [_cell(point[c], point[f"{c}_low"], point[f"{c}_high"], 2) for c in columns]
+
+
 def trade_markdown(grid, points, presets) -> str:
     """The tables of ``docs/trade.md``: the points and where the presets sit."""
     from ..study.trade import REFERENCE
@@ -500,16 +506,7 @@ def trade_markdown(grid, points, presets) -> str:
             "|---|---|---|---|---|---|---|---|---|---|---|---|",
         ]
         for _, p in g.iterrows():
-            cells = [
-                _cell(p[f"{c}"], p[f"{c}_low"], p[f"{c}_high"], 2 if "phi_c" not in c else 2)
-                for c in (
-                    "phi_c_error",
-                    "Z_c_error",
-                    "alpha_error",
-                    "beta_error",
-                    "pressure_at_delta_phi_rel_error",
-                )
-            ]
+            cells = _error_cells(p)
             wall = _cell(p.wall_time_s_mean, p.wall_time_s_low, p.wall_time_s_high, 3, False)
             lines.append(
                 f"| {p.point} | {p.n_particles} | {p.compression_rate_diameter_per_step:g} | "
@@ -569,16 +566,7 @@ def preset_table(points, presets, brief=False) -> list[str]:
                 f"{_duration(first.cost_s)} CPU per seed (measured: point {first.point}; "
                 f"dem plan forecast {_duration(first.forecast_s)})"
             )
-            errors = [
-                _cell(p[c], p[f"{c}_low"], p[f"{c}_high"], 2)
-                for c in (
-                    "phi_c_error",
-                    "Z_c_error",
-                    "alpha_error",
-                    "beta_error",
-                    "pressure_at_delta_phi_rel_error",
-                )
-            ]
+            errors = _error_cells(p)
         else:
             wall = f"{_duration(first.cost_s)} per seed (dem plan forecast)"
             errors = ["not measured"] * 5
