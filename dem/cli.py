@@ -1,5 +1,5 @@
 """Command line: ``dem run``, ``dem study``, ``dem analyze``, ``dem measure``, ``dem export``,
-``dem export-lammps``, ``dem plot``, ``dem bench``, ``dem plan``, ``dem demo``.
+``dem export-lammps``, ``dem plot``, ``dem bench``, ``dem plan``, ``dem trade``, ``dem demo``.
 
 Errors in inputs print one line naming the file, the field and the allowed range, and
 exit with status 2; a blow-up exits with status 3 after saving the last good state.
@@ -18,6 +18,7 @@ from . import __version__
 
 DATA = Path(__file__).parent / "data"
 PRESETS = DATA / "studies"
+TRADES = DATA / "trades"
 
 
 class UsageError(ValueError):
@@ -387,6 +388,49 @@ def cmd_study(args):
     return 0
 
 
+def cmd_trade(args):
+    """``dem trade GRID.toml -o DIR``: every point of a trade grid run as a one-series study
+    per seed, then the table, the Pareto plots and the presets beside them."""
+    from .analysis.trade import write_trade_table
+    from .study.runner import StudyLocked, StudyMismatch
+    from .study.trade import load_trade, run_trade
+
+    grid = load_trade(args.grid or TRADES / "default.toml")
+    unknown_points = set(args.point or ()) - {p.name for p in grid.points}
+    if unknown_points:
+        raise UsageError(
+            f"dem trade --point {' '.join(sorted(unknown_points))}: not in {grid.source} "
+            "(points: " + ", ".join(p.name for p in grid.points) + ")"
+        )
+    unknown = set(args.system or ()) - {s.name for s in grid.systems}
+    if unknown:
+        raise UsageError(
+            f"dem trade --system {' '.join(sorted(unknown))}: not in {grid.source} (systems: "
+            + ", ".join(s.name for s in grid.systems)
+            + ")"
+        )
+    print(
+        f"dem {__version__}: trade grid {grid.name}, {len(grid.systems)} systems x "
+        f"{len(grid.points)} points, seeds {list(grid.seeds)} -> {args.output}",
+        file=sys.stderr,
+    )
+    try:
+        if not args.table_only:
+            run_trade(
+                grid, args.output, args.system, progress=not args.quiet, only_points=args.point
+            )
+    except (StudyLocked, StudyMismatch) as err:
+        raise UsageError(str(err)) from None
+    # the table needs every system's reference: it is made of every finished run
+    records = run_trade(grid, args.output, None, progress=False, run=False)
+    if not records:
+        raise UsageError(f"dem trade: {args.output} holds no finished run of {grid.source}")
+    table = write_trade_table(grid, records, args.output)
+    for path in table["files"].values():
+        print(path)
+    return 0
+
+
 def cmd_plan(args):
     """The forecast of a run or a study before it runs (dem.plan)."""
     from .plan import format_plan, load_plan_input, plan_scene, plan_study
@@ -561,6 +605,32 @@ def main(argv=None):
     )
     p.add_argument("--json", action="store_true", help="print the forecast as one JSON object")
     p.set_defaults(func=cmd_plan)
+
+    p = sub.add_parser(
+        "trade",
+        help="speed against accuracy: a grid of N, rate, schedule, relaxation and time step, "
+        "each point a study, errors against a reference, Pareto plots (docs/trade.md)",
+    )
+    p.add_argument("grid", nargs="?", help="trade grid file (TOML; default: the bundled default)")
+    p.add_argument("-o", "--output", required=True, help="trade directory (resumable)")
+    p.add_argument(
+        "--system",
+        nargs="+",
+        help="run only these systems of the grid (the table is then made of every finished run)",
+    )
+    p.add_argument(
+        "--point",
+        nargs="+",
+        help="run only these points (reference, baseline, N=250, ...): several processes "
+        "can share a grid this way",
+    )
+    p.add_argument(
+        "--table-only",
+        action="store_true",
+        help="run nothing: write the table and plots of the runs finished so far",
+    )
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_trade)
 
     p = sub.add_parser("analyze", help="fits, Table I, micromechanics, figures and report")
     p.add_argument("study_dir", help="a study directory written by dem study")
