@@ -11,6 +11,8 @@ import time
 
 import numpy as np
 
+from dem.host import cpu_model
+
 from . import StackError, __version__
 
 #: (label, synth overrides, fit overrides); the first row is the default configuration
@@ -364,20 +366,6 @@ def _typed(r):
         except ValueError:
             out[k] = v
     return out
-
-
-def cpu_model():
-    """The host's CPU model (printed with every bench: ratios depend on the host)."""
-    try:
-        with open("/proc/cpuinfo") as fh:
-            for line in fh:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    import platform
-
-    return platform.processor() or "unknown"
 
 
 def _write_csv(path, columns, rows):
