@@ -967,7 +967,8 @@ def _study_jobs(study, series, recalibrate, calibrations, threads_per_worker):
         "work_s": sum(sum(b) for b in batches),
         "memory_bytes": compression["memory_bytes"],
         "calibration_source": source,
-        "warnings": compression["warnings"],
+        # the series' own scene: the compress-only one has no relaxation (max_steps = 0)
+        "warnings": outside_covered_region(base),
     }
 
 

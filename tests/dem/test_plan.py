@@ -349,6 +349,8 @@ def test_study_forecast_sums_its_runs(monkeypatch):
     assert one["forecast_wall_s"] == pytest.approx(1.0 + series["work_s"])
     chain = 1.0 + sum(max(b) for b in series["batch_wall_s"])
     assert chain <= two["forecast_wall_s"] < one["forecast_wall_s"]
+    # warnings are of the series' scene, not of its compress-only part (max_steps = 0)
+    assert not any("max_steps = 0 " in w for w in series["warnings"])
 
 
 # -- calibration cache, warnings, command line ----------------------------------------------
