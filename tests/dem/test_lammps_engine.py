@@ -334,22 +334,16 @@ def _write(tmp_path, text):
     return path
 
 
+def _small_frictional_scene(**overrides):
+    """150 beads compressed to phi = 0.66 at 2e-3 D/step and relaxed up to 2000 steps."""
+    options = dict(count=150, target_phi=0.66, rate=2e-3, max_steps=2000, window=1000, sample=100)
+    return scene_text("hertz_mindlin", **{**options, **overrides})
+
+
 def test_scene_bench_times_both_engines_and_names_the_cpu(tmp_path, capsys):
     from dem.bench import cpu_model
 
-    path = _write(
-        tmp_path,
-        scene_text(
-            "hertz_mindlin",
-            count=150,
-            target_phi=0.66,
-            rate=2e-3,
-            max_steps=2000,
-            window=1000,
-            sample=100,
-            checkpoint=1000,
-        ),
-    )
+    path = _write(tmp_path, _small_frictional_scene(checkpoint=1000))
     assert main(["bench", "--scene", str(path), "--lammps", "--threads", "1", "--json"]) == 0
     res = json.loads(capsys.readouterr().out)
     assert res["cpu_model"] == cpu_model() and res["cpu_model"]
@@ -366,20 +360,7 @@ def test_scene_bench_times_both_engines_and_names_the_cpu(tmp_path, capsys):
 def test_dem_run_again_resumes_a_killed_deck(tmp_path, capsys):
     """``dem run --engine lammps`` over a work directory whose deck (the same one) stopped
     at a checkpoint continues it, and ends where an uninterrupted run ends."""
-    path = _write(
-        tmp_path,
-        scene_text(
-            "hertz_mindlin",
-            count=150,
-            target_phi=0.66,
-            rate=2e-3,
-            max_steps=2000,
-            window=1000,
-            sample=100,
-            checkpoint=500,
-            tolerance=1e-12,
-        ),
-    )
+    path = _write(tmp_path, _small_frictional_scene(checkpoint=500, tolerance=1e-12))
     scene = load_scene(path)
     whole = tmp_path / "whole.h5"
     assert main(["run", str(path), "-o", str(whole), "--engine", "lammps", "-q"]) == 0
