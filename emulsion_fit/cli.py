@@ -158,6 +158,9 @@ def format_report(law):
     ratio = r.get("checks", {}).get("contact_residual_ratio")
     if ratio is not None:
         lines.append(f"check: residual around contacts / inside droplets = {ratio:.2f}")
+    significance = r.get("checks", {}).get("facet_median_significance")
+    if significance is not None:
+        lines.append(f"check: median facet significance A_mea / sigma = {significance:.1f}")
     rd = r.get("checks", {}).get("radius_definition")
     if rd:
         lines.append(

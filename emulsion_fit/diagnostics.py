@@ -17,6 +17,12 @@ when the model holds, and each warning names what it saw and what it may bias:
 ``contact_residual``
     Mean squared normalised residual in the contacts' cylinders, over that in the rest of the
     droplets: structure around contacts the facet model does not explain.
+``facets_unresolved``
+    The median significance (A_mea over its noise) of the fitted contacts is low: the facets
+    are not seen above the noise (facets below a voxel, a dim facet phase), so A_mea is
+    noise and the fitted exponent measures nothing. The selection keeps faint contacts on
+    purpose (selecting on A_mea would bias b), so only this check can say so. Measured: 1.9
+    on a stack whose facets average 0.3 voxel in area, 20-30 on stacks of either generator.
 ``orientation_split``
     b from facets facing z (|n_z| > 1/2) and from facets facing the image plane disagree
     beyond their intervals. An imaging error is anisotropic (the PSF is 3x longer along z),
@@ -43,6 +49,7 @@ THRESHOLDS = dict(
     facet_relative_mismatch=0.15,
     contact_residual_ratio=1.5,
     orientation_split_sigmas=3.0,
+    facet_median_significance=3.0,
 )
 
 
@@ -221,8 +228,17 @@ def radius_definition_split(contacts_other, selected_other, fit, definition, fit
 
 
 def result_warnings(checks, thresholds=THRESHOLDS):
-    """Warnings from the residual and orientation checks."""
+    """Warnings from the residual, facet-significance and orientation checks."""
     out = []
+    significance = checks.get("facet_median_significance")
+    if significance is not None and significance < thresholds["facet_median_significance"]:
+        _warn(
+            out,
+            "facets_unresolved",
+            f"the fitted contacts' facets are barely above the noise (median A_mea / sigma "
+            f"{significance:.1f} < {thresholds['facet_median_significance']}): facets below "
+            "the resolution or too dim; A_mea is noise and b is not measured",
+        )
     ratio = checks.get("contact_residual_ratio")
     if ratio is not None and np.isfinite(ratio) and ratio > thresholds["contact_residual_ratio"]:
         _warn(

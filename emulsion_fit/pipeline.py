@@ -515,6 +515,7 @@ def _model_checks(
         orientation_split=diagnostics.orientation_split(
             contacts, selected, dict(fit_kw, n_bootstrap=min(fit_kw["n_bootstrap"], 300))
         ),
+        facet_median_significance=float(np.median(contacts.significance[selected])),
     )
     warnings = diagnostics.calibration_warnings(calibration) + diagnostics.result_warnings(checks)
     return checks, warnings

@@ -93,3 +93,49 @@ def test_droplets_cut_by_border_are_detected_and_their_edge_contacts_dropped():
     )
     k = {tuple(p): i for i, p in enumerate(truth["contacts"])}
     assert not con.inside[k[(0, 1)]]  # its facet is centred on the x = 0 face
+
+
+def _fit_20um(**synth_options):
+    """A 20 um stack of the synth generator (~40 usable contacts), fitted briefly."""
+    stack, truth, _ = synthesize(box_length_um=20.0, seed=3, **synth_options)
+    return fit_stack(stack, progress=False, n_sweeps=3, polish_iterations=1, n_bootstrap=50)
+
+
+def _codes(result):
+    return {w["code"] for w in result.warnings}
+
+
+def test_facets_below_one_voxel_warn_that_b_is_not_measured():
+    # a = 60 plants facets of median 0.012 um^2, 0.3 of a voxel's 0.04 um^2: A_mea is noise
+    # (the selection keeps faint contacts, so only the significance check can tell)
+    r = _fit_20um(area_prefactor=60.0)
+    assert r.checks["facet_median_significance"] < 3.0
+    assert "facets_unresolved" in _codes(r)
+
+
+def test_the_unresolved_facet_warning_fires_below_its_threshold_only():
+    from emulsion_fit.diagnostics import result_warnings
+
+    assert [w["code"] for w in result_warnings({"facet_median_significance": 1.9})] == [
+        "facets_unresolved"
+    ]
+    assert result_warnings({"facet_median_significance": 27.7}) == []
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(
+    "synth_options",
+    [dict(photons_per_grey=0.0, read_noise_grey=0.0), dict(polydispersity=0.0)],
+    ids=["noise-free", "one-droplet-size"],
+)
+def test_noise_free_and_monodisperse_stacks_are_fitted_without_warnings(synth_options):
+    # neither is an extreme for the pipeline: the noise model falls to quantisation only
+    # (gain 0) and one droplet size still gives a range of xi; the law covers the plant
+    r = _fit_20um(**synth_options)
+    lo, hi = r.fit_after.ci_area_exponent
+    assert lo < 0.78 < hi
+    assert abs(r.fit_after.area_prefactor / 2.67 - 1) < 0.15
+    assert not _codes(r)
+    if synth_options.get("photons_per_grey") == 0.0:
+        assert r.calibration["noise_model"]["gain"] == 0.0
+        assert r.calibration["noise_model"]["offset_grey2"] < 1 / 12  # rounding only
