@@ -38,6 +38,60 @@ class Minimised:
     converged: bool
 
 
+class Fire:
+    """FIRE's adaptive state (time step, mixing, count of downhill steps) over an engine.
+
+    Used by :func:`fire` and by the protocol's ``method = "fire"`` relaxation, which advances
+    it in chunks between its samples. Between chunks the engine keeps the current FIRE step;
+    :meth:`restart` returns to the engine's own step and the initial mixing (the protocol
+    restarts at every checkpoint, so that a resumed run continues exactly as the
+    uninterrupted one).
+
+    Parameters
+    ----------
+    engine : Engine
+        A frictionless engine; its time step is the initial FIRE step.
+    max_time_step_factor : float
+        Largest FIRE step, in units of the engine's time step (see :func:`fire`).
+    """
+
+    def __init__(self, engine: Engine, max_time_step_factor: float = 5.0):
+        if engine.frictional:
+            raise ValueError(
+                f"FIRE: the law {engine.law.name!r} is frictional; its tangential springs "
+                "depend on the path, so there is no energy to minimise"
+            )
+        if not max_time_step_factor >= 1.0:
+            raise ValueError("FIRE: max_time_step_factor must be >= 1")
+        self.engine = engine
+        self.base_time_step = engine.time_step
+        self.max_time_step = max_time_step_factor * engine.time_step
+        self.restart()
+
+    def restart(self):
+        """Back to the engine's own time step and the initial mixing, velocities kept."""
+        self.engine.time_step = self.base_time_step
+        self.alpha, self.downhill_steps = _ALPHA_START, 0
+
+    def advance(self, n_steps: int):
+        """``n_steps`` FIRE steps at fixed box, without the engine's damping."""
+        engine, s = self.engine, self.engine.state
+        damping, engine.damping_rate = engine.damping_rate, 0.0
+        try:
+            for _ in range(n_steps):
+                engine.advance(1)
+                if steer(s.velocity, s.force, self.alpha) > 0.0:
+                    self.downhill_steps += 1
+                    if self.downhill_steps > _N_MIN:
+                        engine.time_step = min(engine.time_step * _F_INC, self.max_time_step)
+                        self.alpha *= _F_ALPHA
+                else:  # going uphill: steer stopped every particle
+                    engine.time_step *= _F_DEC
+                    self.alpha, self.downhill_steps = _ALPHA_START, 0
+        finally:
+            engine.damping_rate = damping
+
+
 def fire(
     engine: Engine,
     tolerance: float = 1e-6,
@@ -64,39 +118,19 @@ def fire(
     check_every : int
         Steps between two evaluations of the ratio (each builds the contact network).
     """
-    if engine.frictional:
-        raise ValueError(
-            f"fire: the law {engine.law.name!r} is frictional; its tangential springs depend "
-            "on the path, so there is no energy to minimise"
-        )
-    if not (0.0 < tolerance and max_steps >= 1 and max_time_step_factor >= 1.0):
-        raise ValueError(
-            "fire: tolerance must be > 0, max_steps >= 1 and max_time_step_factor >= 1"
-        )
-    s = engine.state
-    dt0, damping = engine.time_step, engine.damping_rate
-    dt_max = max_time_step_factor * dt0
-    engine.damping_rate = 0.0
-    alpha, uphill_free = _ALPHA_START, 0
+    if not (0.0 < tolerance and max_steps >= 1):
+        raise ValueError("fire: tolerance must be > 0 and max_steps >= 1")
+    stepper = Fire(engine, max_time_step_factor)
     ratio, done = _ratio(engine), 0
     try:
         while ratio >= tolerance and done < max_steps:
             chunk = min(check_every, max_steps - done)
-            for _ in range(chunk):
-                engine.advance(1)
-                if steer(s.velocity, s.force, alpha) > 0.0:
-                    uphill_free += 1
-                    if uphill_free > _N_MIN:
-                        engine.time_step = min(engine.time_step * _F_INC, dt_max)
-                        alpha *= _F_ALPHA
-                else:  # going uphill: steer stopped every particle
-                    engine.time_step *= _F_DEC
-                    alpha, uphill_free = _ALPHA_START, 0
+            stepper.advance(chunk)
             done += chunk
             ratio = _ratio(engine)
     finally:
-        engine.time_step, engine.damping_rate = dt0, damping
-        s.velocity[:] = 0.0
+        stepper.restart()
+        engine.state.velocity[:] = 0.0
     return Minimised(done, ratio, ratio < tolerance)
 
 

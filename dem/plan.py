@@ -185,6 +185,11 @@ def model_of(scene: Scene) -> dict:
             "the damping acts on translations only; spins are judged by the rotational "
             "energy criterion"
         )
+    if scene.protocol.relaxation.method == "fire":
+        notes.append(
+            "relaxation by FIRE (no damping; the relaxation's steps are FIRE steps, not "
+            "physical time, and cost like damped ones plus one Python call each)"
+        )
     return {
         "law": law.name,
         "family": law_family(law),

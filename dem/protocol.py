@@ -25,6 +25,7 @@ from tqdm import tqdm
 
 from . import measure
 from .engine import Engine, State, at_rest
+from .minimise import Fire
 from .packing import box_length_for, particle_radii, random_gas, volume_fraction
 from .scene import Scene, SceneError
 
@@ -269,6 +270,7 @@ class Run:
         # written into the run file as attributes (a study's series and role)
         self.annotations: dict[str, str] = {}
         self.drift = math.nan
+        self._fire_stepper = None
         chosen = scene.protocol.relaxation.zero_pressure_Pa
         # below jamming the pressure decays to nothing; 1e-9 of G (grains) or of sigma/R
         # (droplets) is far below any jammed state the paper reports
@@ -407,7 +409,10 @@ class Run:
             else:
                 box_step, left = 0.0, rx.max_steps - s.stage_step
             n = min(every - s.step % every, left)
-            self.engine.advance(n, box_step)
+            if s.stage == "relax" and rx.method == "fire":
+                self._fire().advance(n)
+            else:
+                self.engine.advance(n, box_step)
             bar.update(n)
             stage_length = n_compress if s.stage == "compress" else rx.max_steps
             if s.step % every and s.stage_step < stage_length:
@@ -431,8 +436,11 @@ class Run:
                 if writer:
                     writer(self)
                 # rebuilt with or without a writer, so that a resumed run, or a branch
-                # started from this state, sees the very same neighbour list
+                # started from this state, sees the very same neighbour list; FIRE restarts
+                # here for the same reason (its adaptive step is not stored)
                 self.engine.rebuild()
+                if self._fire_stepper is not None:
+                    self._fire_stepper.restart()
             bar.set_postfix(
                 phi=f"{row['phi']:.4f}",
                 P=f"{row['pressure_Pa']:.3g}Pa",
@@ -443,6 +451,12 @@ class Run:
         if writer:
             writer(self)
         return self.status
+
+    def _fire(self) -> Fire:
+        """The FIRE stepper of a ``method = "fire"`` relaxation, over the current engine."""
+        if self._fire_stepper is None or self._fire_stepper.engine is not self.engine:
+            self._fire_stepper = Fire(self.engine)
+        return self._fire_stepper
 
     @property
     def n_compress(self) -> int:

@@ -31,6 +31,10 @@ PAPER_DIAMETERS_PER_STEP_PER_M_PER_S = {
 # slows without bound.
 MAX_INITIAL_PHI = 0.35
 
+#: how the constant-volume relaxation is integrated: damped molecular dynamics (the paper's
+#: protocol) or FIRE (frictionless laws only; dem/minimise.py)
+RELAXATION_METHODS = ("damped", "fire")
+
 
 class SceneError(ValueError):
     """A scene file is missing a field or has one out of range."""
@@ -57,6 +61,7 @@ class Contact:
 
 @dataclass(frozen=True)
 class Relaxation:
+    method: str
     max_steps: int
     window_steps: int
     pressure_tolerance: float
@@ -302,7 +307,16 @@ def parse_scene(text, source="<scene>", base_dir=".", law_data=None) -> Scene:
     rx.name = "protocol.relaxation"
     pr.used.add("relaxation")
     pr.finish()
+    method = rx.choice("method", RELAXATION_METHODS, "damped")
+    if method == "fire" and contact.law == "hertz_mindlin" and contact.friction != 0.0:
+        rx.fail(
+            "method",
+            method,
+            f"needs a frictionless law (friction = {contact.friction:g}): tangential springs "
+            "depend on the path, so there is no energy to minimise; allowed 'damped'",
+        )
     relaxation = Relaxation(
+        method=method,
         max_steps=rx.number("max_steps", 0, 1e12, 500_000, integer=True, lo_open=False),
         window_steps=rx.number("window_steps", 1, 1e10, 20_000, integer=True, lo_open=False),
         pressure_tolerance=rx.number("pressure_tolerance", 0.0, 1.0, 1e-3),

@@ -230,7 +230,7 @@ def _knobs_of(series, phi_resolution) -> dict:
         "relaxation_window_steps": rx.window_steps,
         "relaxation_pressure_tolerance": rx.pressure_tolerance,
         "relaxation_unbalanced_force_tolerance": rx.unbalanced_force_tolerance,
-        "relaxation_method": "damped",
+        "relaxation_method": rx.method,
         "time_step_fraction": scene.integrator.time_step_fraction,
         "law": law,
         "friction": scene.contact.friction if law == "hertz_mindlin" else 0.0,

@@ -42,9 +42,6 @@ KNOBS = (
     "relaxation_method",
     "time_step_fraction",
 )
-#: how a relaxation may be carried out in the protocol; FIRE (dem/minimise.py) minimises
-#: dem bench's packings but is not a relaxation stage of the protocol (see docs/trade.md)
-RELAXATION_METHODS = ("damped",)
 #: the fields of a [relaxations.NAME] and a [schedules.NAME] table
 RELAXATION_FIELDS = (
     "max_steps",
@@ -292,14 +289,8 @@ def point_scene(grid: TradeGrid, system: System, point: Point) -> dict:
     protocol.update(_named(grid.schedules, "schedules", knobs["schedule"], "schedule", where))
     relaxation = _named(grid.relaxations, "relaxations", knobs["relaxation"], "relaxation", where)
     protocol.setdefault("relaxation", {}).update(relaxation)
-    method = knobs["relaxation_method"]
-    if method not in RELAXATION_METHODS:
-        raise SceneError(
-            f"{where}: relaxation_method = {method!r}: must be one of "
-            + ", ".join(map(repr, RELAXATION_METHODS))
-            + " (the protocol relaxes by damped MD only; FIRE in dem/minimise.py is not a "
-            "relaxation stage of it)"
-        )
+    # the scene parser checks it: "fire" only for frictionless laws
+    protocol["relaxation"]["method"] = knobs["relaxation_method"]
     data.setdefault("integrator", {})["time_step_fraction"] = knobs["time_step_fraction"]
     # the scene's own parser checks every value against its range, named by this point,
     # and the run's start checks the box against the neighbour reach (too few particles)

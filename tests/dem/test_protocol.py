@@ -53,10 +53,13 @@ def test_verdict_reads_the_trend_not_two_end_points():
     )
 
 
-@pytest.mark.parametrize("law", ["hertz_mindlin", "emulsion"])
-def test_resume_after_a_kill_reproduces_the_uninterrupted_run(tmp_path, law):
+@pytest.mark.parametrize(
+    "law,method", [("hertz_mindlin", "damped"), ("emulsion", "damped"), ("emulsion", "fire")]
+)
+def test_resume_after_a_kill_reproduces_the_uninterrupted_run(tmp_path, law, method):
     """pitfalls: a restart must carry forces, spins and every tangential spring; the
-    resumed run must match the uninterrupted one bit for bit, friction on."""
+    resumed run must match the uninterrupted one bit for bit, friction on (and a FIRE
+    relaxation, whose adaptive step restarts at every checkpoint)."""
     text = scene_text(
         law,
         count=80,
@@ -65,6 +68,7 @@ def test_resume_after_a_kill_reproduces_the_uninterrupted_run(tmp_path, law):
         window=10**6,
         sample=250,
         checkpoint=1000,
+        relaxation_extra=f'method = "{method}"',
     )
     whole, _ = run_scene(text, tmp_path / "whole.h5")
 
@@ -102,6 +106,44 @@ def test_resume_after_a_kill_reproduces_the_uninterrupted_run(tmp_path, law):
             np.testing.assert_array_equal(
                 a["state/angular_velocity"][...], b["state/angular_velocity"][...]
             )
+
+
+def test_fire_relaxation_reaches_force_balance_in_fewer_steps_than_damping():
+    """FIRE (frictionless laws) relaxes the same compressed packing to an unbalanced force
+    ratio near round-off, where the paper's damped dynamics stops at the tolerance."""
+    out = {}
+    for method in ("damped", "fire"):
+        text = scene_text(
+            "emulsion",
+            count=200,
+            target_phi=0.70,
+            max_steps=60000,
+            window=3000,
+            relaxation_extra=f'method = "{method}"',
+        )
+        run, status = run_scene(text)
+        assert status == "steady"
+        ts = run.timeseries
+        relaxing = np.asarray(ts["stage"]) == 1
+        steps = np.asarray(ts["step"])[relaxing]
+        out[method] = (steps[-1] - steps[0], ts["unbalanced_force_ratio"][-1], run.summary())
+    assert out["fire"][0] < out["damped"][0]
+    assert out["fire"][1] < 1e-9 < out["damped"][1]
+    # one packing, two minima of its energy landscape: the same pressure to within the
+    # spread of minima at this N (measured 4-13 % at N = 500; zero would be suspicious)
+    p = {m: out[m][2]["pressure_Pa"] for m in out}
+    assert abs(p["fire"] / p["damped"] - 1) < 0.3
+
+
+def test_fire_relaxation_of_a_frictional_scene_is_refused():
+    from dem.scene import SceneError
+
+    text = scene_text("hertz_mindlin", relaxation_extra='method = "fire"')
+    with pytest.raises(SceneError, match=r"relaxation\] method.*frictionless law"):
+        parse_scene(text)
+    with pytest.raises(SceneError, match="must be one of 'damped', 'fire'"):
+        parse_scene(scene_text("emulsion", relaxation_extra='method = "cg"'))
+    parse_scene(scene_text("hertz_mindlin", friction=0.0, relaxation_extra='method = "fire"'))
 
 
 def test_blow_up_stops_with_a_diagnosis_and_keeps_the_last_good_state(tmp_path):

@@ -81,7 +81,11 @@ def _grid(tmp_path, text=GRID):
             ("phi_above_phi_c = 0.01", "phi_above_phi_c = 0.5"),
             r"\[trade\] phi_above_phi_c = 0.5: must be a number in \(0, 0.1\]",
         ),
-        (('relaxation_method = "damped"', 'relaxation_method = "fire"'), "damped MD only"),
+        (
+            ('relaxation_method = "damped"', 'relaxation_method = "cg"'),
+            r"point reference: \[protocol.relaxation\] method = 'cg': "
+            r"must be one of 'damped', 'fire'",
+        ),
         (('schedule = "constant"', 'schedule = "slow"'), r"must name a \[schedules.NAME\]"),
         (
             ("particles = 50", "particles = 2"),
@@ -295,3 +299,17 @@ def test_the_table_of_stored_runs_has_units_in_its_columns_and_a_plot(tmp_path):
     assert np.isfinite(points.loc["baseline", "phi_c_mean"])
     assert table["files"]["pareto_em"].exists()
     assert "| baseline |" in table["files"]["markdown"].read_text()
+
+
+def test_a_fire_point_of_a_frictional_system_is_refused_naming_the_point(tmp_path):
+    text = (
+        (TRADES / "default.toml")
+        .read_text()
+        .replace("[vary]", '[vary]\nrelaxation_method = ["fire"]')
+    )
+    with pytest.raises(
+        SceneError,
+        match=r"point method=fire: \[protocol.relaxation\] method = "
+        r"'fire': needs a frictionless law \(friction = 0.3\)",
+    ):
+        parse_trade(text, source="default.toml", base_dir=TRADES)
