@@ -15,7 +15,8 @@ A plan reads a scene (or a study) and reports
   of real protocol on small packings, cached per CPU model, thread count, package version
   and kernel sources);
 - **warnings** for knobs outside :data:`COVERED_REGION`, the region in which this code's
-  speed and accuracy have been measured.
+  speed and accuracy have been measured, and outside the points of the measured trade table
+  (:data:`TRADE_TABLE`, ``dem trade``), where the error of the answers is known.
 
 The relaxation ends at its verdict, which depends on how far the packing lies from phi_c
 and cannot be known before the run. The point forecast takes the lengths measured in this
@@ -709,6 +710,64 @@ def _typical_phi_c(law):
     return None
 
 
+#: the measured trade table (``dem trade``'s trade.csv of the bundled default grid, copied
+#: from docs/measurements/dem_trade.csv): the knob values whose answers' errors are measured
+TRADE_TABLE = Path(__file__).parent / "data" / "trades" / "default_measured.csv"
+#: (table, field, the trade table's column) of the knobs compared with it
+TRADE_KNOBS = (
+    ("particles", "count", "n_particles"),
+    ("protocol", "compression_rate_diameter_per_step", "compression_rate_diameter_per_step"),
+    ("protocol.relaxation", "max_steps", "relaxation_max_steps"),
+    ("protocol.relaxation", "window_steps", "relaxation_window_steps"),
+    ("protocol.relaxation", "pressure_tolerance", "relaxation_pressure_tolerance"),
+    ("integrator", "time_step_fraction", "time_step_fraction"),
+)
+
+
+def outside_trade_table(scene: Scene, table=TRADE_TABLE) -> list[str]:
+    """One line for every knob of ``scene`` outside the range of the measured trade points of
+    its law family (same law, friction zero or not); one line if the family has none."""
+    import pandas as pd
+
+    if not Path(table).exists():
+        return []
+    points = pd.read_csv(table)
+    c = scene.contact
+    frictional = c.law == "hertz_mindlin" and c.friction != 0.0
+    family = points[(points["law"] == c.law) & ((points["friction"] != 0.0) == frictional)]
+    family = family[family["relaxation_method"] == scene.protocol.relaxation.method]
+    what = f"{c.law}" + (f", mu = {c.friction:g}" if c.law == "hertz_mindlin" else "")
+    source = f"dem trade {Path(table).name}"
+    if family.empty:
+        return [
+            f"the trade table ({source}) has no point of this law ({what}) and relaxation "
+            f"method ({scene.protocol.relaxation.method}): the error of its answers against a "
+            "reference is not measured"
+        ]
+    values = {
+        ("particles", "count"): scene.particles.count,
+        ("protocol", "compression_rate_diameter_per_step"): (
+            scene.protocol.compression_rate_diameter_per_step
+        ),
+        ("protocol.relaxation", "max_steps"): scene.protocol.relaxation.max_steps,
+        ("protocol.relaxation", "window_steps"): scene.protocol.relaxation.window_steps,
+        ("protocol.relaxation", "pressure_tolerance"): (
+            scene.protocol.relaxation.pressure_tolerance
+        ),
+        ("integrator", "time_step_fraction"): scene.integrator.time_step_fraction,
+    }
+    out = []
+    for name, key, column in TRADE_KNOBS:
+        v, lo, hi = values[(name, key)], family[column].min(), family[column].max()
+        # a relative margin: 1e-5 and 1.0000001e-5 are one rate
+        if not lo * (1 - 1e-9) <= v <= hi * (1 + 1e-9):
+            out.append(
+                f"[{name}] {key} = {v:g} lies outside the trade table's points [{lo:g}, "
+                f"{hi:g}] ({source}, {what}): the error of the answers there is not measured"
+            )
+    return out
+
+
 def outside_covered_region(scene: Scene) -> list[str]:
     """One line for every knob of ``scene`` outside :data:`COVERED_REGION`."""
     values = {
@@ -739,6 +798,11 @@ def outside_covered_region(scene: Scene) -> list[str]:
                 f"({where}): speed and accuracy there are not measured"
             )
     return out
+
+
+def knob_warnings(scene: Scene) -> list[str]:
+    """:func:`outside_covered_region` and :func:`outside_trade_table`."""
+    return outside_covered_region(scene) + outside_trade_table(scene)
 
 
 def plan_scene(
@@ -796,7 +860,7 @@ def plan_scene(
     compression_s = (
         c["gas_steps"] * gas_step + c["dense_steps"] * dense_step + c["samples"] * sample
     )
-    warnings = outside_covered_region(scene)
+    warnings = knob_warnings(scene)
     phi_c = _typical_phi_c(law)
     near = rx["phi_band"] == "near"
     if near:
@@ -973,7 +1037,7 @@ def _study_jobs(study, series, recalibrate, calibrations, threads_per_worker):
         "memory_bytes": compression["memory_bytes"],
         "calibration_source": source,
         # the series' own scene: the compress-only one has no relaxation (max_steps = 0)
-        "warnings": outside_covered_region(base),
+        "warnings": knob_warnings(base),
     }
 
 

@@ -387,6 +387,39 @@ def test_knobs_outside_the_measured_region_warn():
         assert plan.outside_covered_region(load_scene(path)) == []
 
 
+def test_knobs_outside_the_trade_tables_points_warn(tmp_path):
+    """dem plan compares a scene with the measured trade points of its law family."""
+    table = tmp_path / "trade.csv"
+    columns = [c for _, _, c in plan.TRADE_KNOBS]
+    rows = [[250, 1e-4, 4e5, 10000, 1e-3, 0.1], [1000, 1e-5, 1e5, 5000, 2e-3, 0.2]]
+    table.write_text(
+        ",".join(columns + ["law", "friction", "relaxation_method"])
+        + "\n"
+        + "".join(",".join(map(str, r + ["hertz_mindlin", 0.3, "damped"])) + "\n" for r in rows)
+    )
+
+    def lines(**knobs):
+        return plan.outside_trade_table(parse_scene(scene_text(**knobs)), table)
+
+    inside = dict(law="hertz_mindlin", count=500, rate=1e-5, max_steps=100000, window=5000)
+    assert lines(**inside) == []
+    (line,) = lines(**dict(inside, count=2000))
+    assert "[particles] count = 2000 lies outside the trade table's points [250, 1000]" in line
+    (line,) = lines(**dict(inside, rate=3e-4))
+    assert "compression_rate_diameter_per_step = 0.0003" in line
+    # another friction, law or method: the family has no measured point
+    (line,) = lines(**dict(inside, friction=0.0))
+    assert "no point of this law (hertz_mindlin, mu = 0)" in line
+    (line,) = lines(law="emulsion")
+    assert "no point of this law (emulsion)" in line
+    # the shipped table (dem trade's trade.csv) has every column the plan reads
+    import pandas as pd
+
+    shipped = pd.read_csv(plan.TRADE_TABLE)
+    assert set(columns + ["law", "friction", "relaxation_method"]) <= set(shipped.columns)
+    assert len(shipped) >= 2
+
+
 def test_json_has_the_forecast_keys(monkeypatch, capsys):
     monkeypatch.setattr(plan, "rates", lambda *a, **k: (_fake_calibration(), "fake"))
     assert main(["plan", str(BUNDLED[1]), "--json"]) == 0
