@@ -744,18 +744,7 @@ def outside_trade_table(scene: Scene, table=TRADE_TABLE) -> list[str]:
             f"method ({scene.protocol.relaxation.method}): the error of its answers against a "
             "reference is not measured"
         ]
-    values = {
-        ("particles", "count"): scene.particles.count,
-        ("protocol", "compression_rate_diameter_per_step"): (
-            scene.protocol.compression_rate_diameter_per_step
-        ),
-        ("protocol.relaxation", "max_steps"): scene.protocol.relaxation.max_steps,
-        ("protocol.relaxation", "window_steps"): scene.protocol.relaxation.window_steps,
-        ("protocol.relaxation", "pressure_tolerance"): (
-            scene.protocol.relaxation.pressure_tolerance
-        ),
-        ("integrator", "time_step_fraction"): scene.integrator.time_step_fraction,
-    }
+    values = _knob_values(scene)
     out = []
     for name, key, column in TRADE_KNOBS:
         v, lo, hi = values[(name, key)], family[column].min(), family[column].max()
@@ -768,27 +757,29 @@ def outside_trade_table(scene: Scene, table=TRADE_TABLE) -> list[str]:
     return out
 
 
+def _knob_values(scene: Scene) -> dict:
+    """The knobs of :data:`COVERED_REGION` and :data:`TRADE_KNOBS`, by (table, field)."""
+    p, rx, ig = scene.protocol, scene.protocol.relaxation, scene.integrator
+    return {
+        ("particles", "count"): scene.particles.count,
+        ("protocol", "compression_rate_diameter_per_step"): p.compression_rate_diameter_per_step,
+        ("protocol", "gas_compression_rate_diameter_per_step"): (
+            p.gas_compression_rate_diameter_per_step
+        ),
+        ("protocol", "target_phi"): p.target_phi,
+        ("protocol.relaxation", "max_steps"): rx.max_steps,
+        ("protocol.relaxation", "window_steps"): rx.window_steps,
+        ("protocol.relaxation", "pressure_tolerance"): rx.pressure_tolerance,
+        ("integrator", "time_step_fraction"): ig.time_step_fraction,
+        ("integrator", "skin"): ig.skin,
+        ("integrator", "damping"): ig.damping,
+        ("integrator", "max_overlap"): ig.max_overlap,
+    }
+
+
 def outside_covered_region(scene: Scene) -> list[str]:
     """One line for every knob of ``scene`` outside :data:`COVERED_REGION`."""
-    values = {
-        ("particles", "count"): scene.particles.count,
-        ("protocol", "compression_rate_diameter_per_step"): (
-            scene.protocol.compression_rate_diameter_per_step
-        ),
-        ("protocol", "gas_compression_rate_diameter_per_step"): (
-            scene.protocol.gas_compression_rate_diameter_per_step
-        ),
-        ("protocol", "target_phi"): scene.protocol.target_phi,
-        ("protocol.relaxation", "max_steps"): scene.protocol.relaxation.max_steps,
-        ("protocol.relaxation", "window_steps"): scene.protocol.relaxation.window_steps,
-        ("protocol.relaxation", "pressure_tolerance"): (
-            scene.protocol.relaxation.pressure_tolerance
-        ),
-        ("integrator", "time_step_fraction"): scene.integrator.time_step_fraction,
-        ("integrator", "skin"): scene.integrator.skin,
-        ("integrator", "damping"): scene.integrator.damping,
-        ("integrator", "max_overlap"): scene.integrator.max_overlap,
-    }
+    values = _knob_values(scene)
     out = []
     for table, key, lo, hi, where in COVERED_REGION:
         v = values[(table, key)]
