@@ -26,6 +26,9 @@ from .critical import group_fits, load_index
 #: differences, ``relative`` ones ratios minus one
 QUANTITIES = (
     ("phi_c", "1", "absolute"),
+    # the bisection's bracket, independent of the fit: where the fit's phi_c is flagged
+    # (below a packing that unjams, an extrapolation), this one still holds
+    ("phi_c_bracket_mid", "1", "absolute"),
     ("Z_c", "1", "absolute"),
     ("alpha", "1", "absolute"),
     ("beta", "1", "absolute"),
@@ -66,6 +69,7 @@ def run_estimates(study_dir, phi_above_phi_c) -> dict:
         "pressure_at_delta_phi": prefactor * phi_above_phi_c**alpha,
         "phi_c_bracket_low": low,
         "phi_c_bracket_high": high,
+        "phi_c_bracket_mid": (low + high) / 2,
         "n_packings": len(frame),
         "n_jammed": result["n_jammed"],
         "n_unjammed": result["n_unjammed"],
@@ -76,11 +80,16 @@ def run_estimates(study_dir, phi_above_phi_c) -> dict:
     }
 
 
+def _values(runs: pd.DataFrame, name) -> np.ndarray:
+    """A quantity's column as floats; nan for records written before it was estimated."""
+    return runs[name].to_numpy(float) if name in runs else np.full(len(runs), math.nan)
+
+
 def _reference_values(runs: pd.DataFrame) -> dict:
     """Mean of the reference seeds' estimates (geometric for the pressure); nan if none."""
     out = {}
     for name, _, kind in QUANTITIES:
-        v = runs[name].to_numpy(float)
+        v = _values(runs, name)
         v = v[np.isfinite(v) & ((v > 0) if kind == "relative" else True)]
         if not v.size:
             out[name] = math.nan
@@ -109,7 +118,7 @@ def errors_against_reference(runs: pd.DataFrame, reference: dict) -> pd.DataFram
     """
     runs = runs.copy()
     for name, _, kind in QUANTITIES:
-        value = runs[name].to_numpy(float)
+        value = _values(runs, name)
         if kind == "relative":
             runs[f"{name}_error"] = value / reference[name] - 1.0
         else:
@@ -169,7 +178,7 @@ def summarise_points(runs: pd.DataFrame) -> pd.DataFrame:
             e = g[f"{name}_error"].to_numpy(float)
             ok = e[np.isfinite(e)]
             column = _error_column(name, unit, kind)
-            estimate = g[name].to_numpy(float)
+            estimate = _values(g, name)
             estimate = estimate[np.isfinite(estimate)]
             stem = f"{name}_{unit}" if unit != "1" else name
             row[f"{stem}_mean"] = float(estimate.mean()) if estimate.size else math.nan
@@ -396,6 +405,7 @@ def write_trade_table(grid, records, out) -> dict:
 
 METRICS = (
     ("phi_c", r"|$\phi_c$ error| (1)"),
+    ("phi_c_bracket_mid", r"|$\phi_c$ bracket mid error| (1)"),
     ("Z_c", r"|$Z_c$ error| (1)"),
     ("alpha", r"|$\alpha$ error| (1)"),
     ("beta", r"|$\beta$ error| (1)"),
@@ -500,10 +510,10 @@ def trade_markdown(grid, points, presets) -> str:
                 "",
             ]
         lines += [
-            "| point | N | D/step | wall time (s) | CPU time (s) | phi_c error | Z_c error "
-            "| alpha error | beta error | pressure ratio - 1 | packings (undecided) "
-            "| seeds flagged |",
-            "|---|---|---|---|---|---|---|---|---|---|---|---|",
+            "| point | N | D/step | wall time (s) | CPU time (s) | phi_c error "
+            "| phi_c bracket mid error | Z_c error | alpha error | beta error "
+            "| pressure ratio - 1 | packings (undecided) | seeds flagged |",
+            "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
         ]
         for _, p in g.iterrows():
             cells = _error_cells(p)
@@ -549,9 +559,10 @@ def preset_table(points, presets, brief=False) -> list[str]:
     grid has every knob of the series, else ``dem plan``'s forecast and no distance; then
     each preset's total. ``brief`` (the README's): the measured series and the totals."""
     lines = [
-        "| preset | series (seeds) | N | cost here, one worker | phi_c error | Z_c error "
-        "| alpha error | beta error | pressure ratio - 1 |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| preset | series (seeds) | N | cost here, one worker | phi_c error "
+        "| phi_c bracket mid error | Z_c error | alpha error | beta error "
+        "| pressure ratio - 1 |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     from ..plan import _duration
 
@@ -569,7 +580,7 @@ def preset_table(points, presets, brief=False) -> list[str]:
             errors = _error_cells(p)
         else:
             wall = f"{_duration(first.cost_s)} per seed (dem plan forecast)"
-            errors = ["not measured"] * 5
+            errors = ["not measured"] * len(QUANTITIES)
         lines.append(
             f"| {preset} | {group} ({seeds}) | {first.n_particles} | {wall} | "
             + " | ".join(errors)
@@ -581,6 +592,8 @@ def preset_table(points, presets, brief=False) -> list[str]:
         lines.append(
             f"| **{preset}** | all {len(g)} series | {g.n_particles.iloc[0]} | "
             f"{_duration(measured + forecast)} of one "
-            f"worker ({_duration(measured)} measured, {_duration(forecast)} forecast) | | | | | |"
+            f"worker ({_duration(measured)} measured, {_duration(forecast)} forecast) |"
+            + " |"
+            * len(QUANTITIES)
         )
     return lines

@@ -197,6 +197,8 @@ def test_errors_are_estimates_minus_the_reference_seed_mean_with_the_range_over_
         [2.0, 8.0],
         [10.0, 14.0],
     )
+    ref["phi_c_bracket_mid"] = [0.645, 0.647]
+    point["phi_c_bracket_mid"] = [0.650, 0.652]
     reference = _reference_values(ref)
     assert reference["phi_c"] == pytest.approx(0.641)
     assert reference["pressure_at_delta_phi"] == pytest.approx(2.0)  # sqrt(1 * 4)
@@ -209,6 +211,14 @@ def test_errors_are_estimates_minus_the_reference_seed_mean_with_the_range_over_
     assert f.phi_c_error == pytest.approx(-0.001)
     assert (f.phi_c_error_low, f.phi_c_error_high) == pytest.approx((-0.011, 0.009))
     assert f.abs_phi_c_error_mean == pytest.approx(0.010)
+    # the bracket's midpoint is compared the same way, independently of the fit
+    assert f.phi_c_bracket_mid_error == pytest.approx(0.005)
+    assert (f.phi_c_bracket_mid_error_low, f.phi_c_bracket_mid_error_high) == pytest.approx(
+        (0.004, 0.006)
+    )
+    # a record written before a quantity was estimated gives nan, not a crash
+    old = summarise_points(errors_against_reference(point.drop(columns="beta"), reference))
+    assert math.isnan(old.beta_error.iloc[0]) and old.beta_seeds_fitted.iloc[0] == 0
     # a seed without a fit is left out of the mean, and the count says so
     assert f.Z_c_error == pytest.approx(5.0 - 6.1) and f.Z_c_seeds_fitted == 1
     assert f.pressure_at_delta_phi_rel_error == pytest.approx(1.5)
