@@ -432,7 +432,13 @@ def plot_trade(grid, points, presets, system, path):
         names = sorted(set(measured[measured.point == p.point].preset)) if len(measured) else []
         entries.append(
             {
-                "label": p.point + (f" (= {', '.join(names)})" if names else ""),
+                "label": p.point
+                + (f" (= {', '.join(names)})" if names else "")
+                + (
+                    " (resumed: cost of its last invocation only)"
+                    if p.any_wall_time_resumed
+                    else ""
+                ),
                 # CPU time: on this shared machine the wall time also counts the periods
                 # other processes held the cores (or had ours stopped)
                 "cost_s": p.cpu_time_s_mean,
@@ -460,7 +466,7 @@ def plot_trade(grid, points, presets, system, path):
     title = (
         f"dem trade {grid.name}, system {system}: jamming {__version__}, {first.cpu_model}, "
         f"{first.threads_per_run} thread per run; errors against the reference (star), "
-        f"bars: range over seeds {first.seeds}"
+        f"bars: range over seeds {', '.join(map(str, grid.seeds))}"
     )
     return plot_pareto(entries, list(METRICS), path, title=title, forecasts=lines)
 
