@@ -55,7 +55,15 @@ def run_estimates(study_dir, phi_above_phi_c) -> dict:
     """
     frame = load_index(study_dir)
     if frame.empty:
-        return {"n_packings": 0, "flags": "no relaxed packings"}
+        # why: the study's series table says (a compression that blew up, for one)
+        series = Path(study_dir) / "series.csv"
+        notes = pd.read_csv(series)["note"].dropna().tolist() if series.exists() else []
+        return {
+            "n_packings": 0,
+            "n_undecided": 0,
+            "flags": "; ".join(["no relaxed packings"] + notes),
+            "n_flags": 1,
+        }
     (result,) = group_fits(frame)
     pf, zf = result["pressure_fit"] or {}, result["coordination_fit"] or {}
     nan = math.nan

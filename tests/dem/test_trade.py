@@ -323,3 +323,15 @@ def test_a_fire_point_of_a_frictional_system_is_refused_naming_the_point(tmp_pat
         r"'fire': needs a frictionless law \(friction = 0.3\)",
     ):
         parse_trade(text, source="default.toml", base_dir=TRADES)
+
+
+def test_a_run_without_packings_is_flagged_with_its_series_note(tmp_path):
+    # a compression that blew up leaves no packing; the trade counts the seed as flagged
+    from dem.analysis.trade import run_estimates
+
+    (tmp_path / "series.csv").write_text(
+        "series,group,note\ngranular-seed1,granular,the compression blew up: overlap xi/R = 0.1\n"
+    )
+    out = run_estimates(tmp_path, 0.01)
+    assert out["n_packings"] == 0 and out["n_flags"] == 1
+    assert out["flags"] == "no relaxed packings; the compression blew up: overlap xi/R = 0.1"
