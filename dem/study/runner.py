@@ -113,14 +113,23 @@ def compress_job(spec: dict) -> dict:
 
         try:
             run.execute(writer=writer, progress=False)
-        except BlowUp as err:
-            # compress.h5 keeps the last good state and the diagnosis; the series stops
-            return {"failed": err.diagnosis, "onset_phi": math.nan, "path_states": []}
+        except BlowUp:
+            return _blown_up(out)
         run.status = "compressed"
         io.write_run(target, run)
     elif _status(target) == "blow-up":
-        return {"failed": _diagnosis(target), "onset_phi": math.nan, "path_states": []}
+        return _blown_up(out)
     return compression_summary(out)
+
+
+def _blown_up(series_dir) -> dict:
+    """The summary of a compression that blew up: compress.h5 keeps the diagnosis and the
+    last good state, and the path up to it is sound (every packing below it retraces the
+    same steps), so the series can go on below ``phi_reached``, the last good phi."""
+    target = Path(series_dir) / COMPRESS
+    with h5py.File(target, "r") as f:
+        reached = float(f["timeseries/phi"][-1])
+    return dict(compression_summary(series_dir), failed=_diagnosis(target), phi_reached=reached)
 
 
 def compression_summary(series_dir) -> dict:
@@ -220,7 +229,7 @@ class SeriesDriver:
         self.study, self.series, self.out = study, series, out / series.key
         self.law_file = law_file
         self.rows: list[dict] = []
-        self.note = ""
+        self.notes: list[str] = []
         self.phi_max = series.phi_max
         self.path_states: list = []
 
@@ -256,8 +265,14 @@ class SeriesDriver:
         }
         (summary,) = yield [Job("compress", spec, f"{s.key} compression")]
         if "failed" in summary:
-            self.note = f"the compression blew up: {summary['failed']}"
-            return
+            # the grains' largest overlap grows with N at fixed phi: a path that a small
+            # series survives can trip max_overlap near phi_max in a large one
+            reached = summary["phi_reached"]
+            self.notes.append(f"the compression blew up: {summary['failed']}")
+            if not summary["path_states"] or reached <= st.path_phi_min:
+                return
+            self.notes.append(f"the series goes on below phi = {reached:.5f}, the last good state")
+            self.phi_max = min(self.phi_max, _round_phi(reached))
         self.path_states = summary["path_states"]
         if s.targets is not None:
             self.rows += yield [self._packing(phi, "target") for phi in s.targets]
@@ -265,7 +280,7 @@ class SeriesDriver:
         # scan around the onset the compression saw, widening until phi_c is bracketed
         onset = summary["onset_phi"]
         if not math.isfinite(onset):
-            self.note = f"the compression to phi_max = {s.phi_max} never became rigid"
+            self.notes.append(f"the compression to phi_max = {self.phi_max} never became rigid")
             return
         step = st.scan_step
         lo_lim = max(st.path_phi_min, s.scene_at(law_file=self.law_file).protocol.initial_phi)
@@ -283,13 +298,13 @@ class SeriesDriver:
             if not math.isfinite(high):  # nothing jammed yet: go up
                 nxt = max(done) + step
                 if nxt > self.phi_max:
-                    self.note = f"no jammed packing up to phi_max = {self.phi_max}"
+                    self.notes.append(f"no jammed packing up to phi_max = {self.phi_max}")
                     return
                 batch = [nxt, nxt + step]
             else:  # nothing unjammed below the lowest jammed: go down
                 nxt = min(done) - step
                 if nxt <= lo_lim:
-                    self.note = f"jammed down to phi = {min(done):.4f}; no unjammed bracket"
+                    self.notes.append(f"jammed down to phi = {min(done):.4f}; no unjammed bracket")
                     break
                 batch = [nxt, nxt - step]
         # bisection along the stored path; an undecided midpoint is stepped around (the
@@ -301,7 +316,7 @@ class SeriesDriver:
                 break
             undecided = sum(r["verdict"] == "undecided" for r in self.rows)
             if undecided >= st.max_undecided:
-                self.note = (
+                self.notes.append(
                     f"bisection stopped at {undecided} undecided states (max_undecided), "
                     f"bracket width {high - low:.2g}"
                 )
@@ -310,7 +325,7 @@ class SeriesDriver:
             batch = [mid] if not self._have(mid) else [0.5 * (low + mid), 0.5 * (mid + high)]
             batch = [p for p in batch if not self._have(p)]
             if not batch:
-                self.note = f"bisection stopped by undecided states near phi = {mid:.6f}"
+                self.notes.append(f"bisection stopped by undecided states near phi = {mid:.6f}")
                 break
             self.rows += yield [self._packing(p, "bisection") for p in batch]
         low, high = bracket(self.rows)
@@ -331,7 +346,7 @@ class SeriesDriver:
             "phi_c_bracket_high": high,
             "phi_resolution": self.study.phi_resolution,
             **{f"n_{k}": v for k, v in counts.items()},
-            "note": self.note,
+            "note": "; ".join(self.notes),
         }
 
 

@@ -286,17 +286,18 @@ def test_dem_study_and_analyze_refuse_bad_input_with_one_line_and_status_2(tmp_p
     assert "no run files" in capsys.readouterr().err
 
 
-def test_a_series_whose_compression_blows_up_is_reported_and_the_study_goes_on(tmp_path):
-    """Compressing far past the overlap the time step was made for stops that series with
-    the diagnosis (its compress.h5 keeps the last good state); the study still finishes."""
+def test_a_series_whose_compression_blows_up_goes_on_below_its_last_good_state(tmp_path):
+    """Compressing far past the overlap the time step was made for stops the compression
+    with the diagnosis (its compress.h5 keeps the last good state); the series is reported
+    and goes on with the path below that state, whose packings are the same as any run's."""
     text = scene_text(
         "emulsion",
         count=100,
         target_phi=0.95,
         rate=2e-3,
-        max_overlap=0.05,
+        max_overlap=0.12,
         sample=100,
-        checkpoint=1000,
+        checkpoint=100,
         seed=3,
     )
     (tmp_path / "scene.toml").write_text(text)
@@ -305,8 +306,17 @@ def test_a_series_whose_compression_blows_up_is_reported_and_the_study_goes_on(t
         load_study(tmp_path / "study.toml"), tmp_path / "out", workers=1, progress=False
     )
     note = result["series"].iloc[0]["note"]
-    assert "compression blew up" in note and "max_overlap = 0.05" in note
-    assert result["index"].empty
+    # measured: the compression at 1e-3 D/step trips 0.12 at phi ~ 0.68, past phi_c ~ 0.64
+    assert "compression blew up" in note and "max_overlap = 0.12" in note
+    reached = float(note.split("goes on below phi = ")[1].split(",")[0])
+    with h5py.File(tmp_path / "out" / result["series"].iloc[0]["series"] / "compress.h5") as f:
+        assert f.attrs["status"] == "blow-up"
+        assert reached == pytest.approx(f["timeseries/phi"][-1], abs=1e-5)  # 5 digits
+        assert f["timeseries/max_overlap_fraction"][-1] <= 0.12
+    index = result["index"]
+    assert len(index) >= 6 and index.phi.max() <= reached + 1e-5
+    assert (index.verdict == "jammed").any() and (index.verdict == "unjammed").any()
+    assert (index.status != "blow-up").all()
 
 
 def test_a_study_holds_the_time_step_and_max_overlap_fixed(tmp_path):
