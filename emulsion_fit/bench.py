@@ -252,12 +252,16 @@ def _check_values(r):
     facet = r.calibration.get("facet")
     psf_fit = r.calibration.get("psf_fit") or {}
     split = r.checks.get("orientation_split") or {}
+    estimators = r.checks.get("estimator_split") or {}
     return dict(
         psf_reduced_chi2=psf_fit.get("reduced_chi2"),
         facet_log_ratio_spread=facet.get("log_ratio_spread") if isinstance(facet, dict) else None,
         contact_residual_ratio=r.checks.get("contact_residual_ratio"),
         orientation_split_sigmas=split.get("sigmas"),
         orientation_split_difference=split.get("difference"),
+        estimator_split_sigmas=estimators.get("sigmas"),
+        estimator_split_difference=estimators.get("difference"),
+        facet_median_significance=r.checks.get("facet_median_significance"),
         radius_definition_difference=(r.checks.get("radius_definition") or {}).get("difference"),
     )
 
@@ -315,6 +319,9 @@ ROBUSTNESS_COLUMNS = [
     "contact_residual_ratio",
     "orientation_split_sigmas",
     "orientation_split_difference",
+    "estimator_split_sigmas",
+    "estimator_split_difference",
+    "facet_median_significance",
     "radius_definition_difference",
     "wall_time_s",
     "render_s",

@@ -158,6 +158,13 @@ def format_report(law):
     ratio = r.get("checks", {}).get("contact_residual_ratio")
     if ratio is not None:
         lines.append(f"check: residual around contacts / inside droplets = {ratio:.2f}")
+    est = r.get("checks", {}).get("estimator_split")
+    if est:
+        lines.append(
+            f"check: the {est['other']} area estimator gives b {est['b_other']:.3f} "
+            f"[{est['ci_b_other'][0]:.3f}, {est['ci_b_other'][1]:.3f}] "
+            f"({est['difference']:+.3f}, {est['sigmas']:.1f} sigma)"
+        )
     significance = r.get("checks", {}).get("facet_median_significance")
     if significance is not None:
         lines.append(f"check: median facet significance A_mea / sigma = {significance:.1f}")

@@ -23,6 +23,15 @@ when the model holds, and each warning names what it saw and what it may bias:
     noise and the fitted exponent measures nothing. The selection keeps faint contacts on
     purpose (selecting on A_mea would bias b), so only this check can say so. Measured: 1.9
     on a stack whose facets average 0.3 voxel in area, 20-30 on stacks of either generator.
+``estimator_split``
+    b from the other area estimator (the plain integral when the matched filter is used, and
+    the reverse) on the same droplets and contacts disagrees beyond both intervals. The
+    matched filter weights the voxels by the disc template, the integral does not: a facet
+    that is not the template's disc (graded, curved, a film around it) biases them
+    differently, while on the model both read the facet's area. Measured on 32 um stacks:
+    b 1.042 against 0.281 (phantom, uniform facets with a film; plant 0.941) and 0.808
+    against 1.422 (soft-edged facets with a film; plant 0.726), both missed by every other
+    check; 0.793 against 0.741 on issue 9's phantom stack (plant 0.85), 1.7 sigma, silent.
 ``orientation_split``
     b from facets facing z (|n_z| > 1/2) and from facets facing the image plane disagree
     beyond their intervals. An imaging error is anisotropic (the PSF is 3x longer along z),
@@ -50,6 +59,7 @@ THRESHOLDS = dict(
     contact_residual_ratio=1.5,
     orientation_split_sigmas=3.0,
     facet_median_significance=3.0,
+    estimator_split_sigmas=3.0,
 )
 
 
@@ -193,6 +203,54 @@ def orientation_split(contacts, selected, fit_kw, min_contacts=30):
     return out
 
 
+def _fit_or_none(contacts, selected, fit_kw):
+    """The law of ``contacts[selected]``, or None when it cannot be fitted."""
+    from . import StackError
+    from .fit import fit_power_law
+
+    if selected.sum() < 10:
+        return None
+    sc = contacts.area_cal_sigma_um2
+    try:
+        return fit_power_law(
+            contacts.area_mea_um2[selected],
+            contacts.area_cal_um2[selected],
+            contacts.area_sigma_um2[selected],
+            sigma_area_cal_um2=None if sc is None else sc[selected],
+            **fit_kw,
+        )
+    except StackError:
+        return None
+
+
+def estimator_split(contacts_other, selected, fit, estimator, other, fit_kw):
+    """b with the areas of the ``other`` estimator on the same contacts, against ``fit``.
+
+    Returns a dict (``estimator``, ``other``, ``b_other``, ``a_other``, ``ci_b_other``,
+    ``difference`` = b_other - b, ``sigmas``: the difference over both intervals' standard
+    errors in quadrature) or None when the other fit fails. The two share their contacts
+    and A_cal, so treating their errors as independent overstates the difference's error:
+    the check is conservative.
+    """
+    from scipy.stats import norm
+
+    f = _fit_or_none(contacts_other, selected, fit_kw)
+    if f is None:
+        return None
+    z = norm.ppf(0.5 + fit.level / 2)
+    se = [(ci[1] - ci[0]) / (2 * z) for ci in (fit.ci_area_exponent, f.ci_area_exponent)]
+    difference = float(f.area_exponent - fit.area_exponent)
+    return dict(
+        estimator=estimator,
+        other=other,
+        b_other=f.area_exponent,
+        a_other=f.area_prefactor,
+        ci_b_other=list(f.ci_area_exponent),
+        difference=difference,
+        sigmas=float(abs(difference) / max(np.hypot(*se), 1e-12)),
+    )
+
+
 def radius_definition_split(contacts_other, selected_other, fit, definition, fit_kw):
     """b and a with xi from the other meaning of the undeformed radius (``pipeline``'s
     ``radius_definition``: the fitted sphere's radius or the volume-equivalent one).
@@ -200,21 +258,8 @@ def radius_definition_split(contacts_other, selected_other, fit, definition, fit
     Returns a dict (``definition``, ``other``, ``b_other``, ``a_other``, ``ci_b_other``,
     ``difference`` = b_other - b, ``n_other``) or None when the other fit fails.
     """
-    from . import StackError
-    from .fit import fit_power_law
-
-    if selected_other.sum() < 10:
-        return None
-    sc = contacts_other.area_cal_sigma_um2
-    try:
-        f = fit_power_law(
-            contacts_other.area_mea_um2[selected_other],
-            contacts_other.area_cal_um2[selected_other],
-            contacts_other.area_sigma_um2[selected_other],
-            sigma_area_cal_um2=None if sc is None else sc[selected_other],
-            **fit_kw,
-        )
-    except StackError:
+    f = _fit_or_none(contacts_other, selected_other, fit_kw)
+    if f is None:
         return None
     return dict(
         definition=definition,
@@ -247,6 +292,16 @@ def result_warnings(checks, thresholds=THRESHOLDS):
             f"the image around contacts is not explained by the facet model (residual "
             f"{ratio:.2f}x that inside droplets > {thresholds['contact_residual_ratio']}): "
             "facets are not the estimator's discs (graded, curved, a film around them)",
+        )
+    est = checks.get("estimator_split")
+    if est is not None and est["sigmas"] > thresholds["estimator_split_sigmas"]:
+        _warn(
+            out,
+            "estimator_split",
+            f"b from the {est['other']} area estimator ({est['b_other']:.3f}) and from the "
+            f"{est['estimator']} one ({est['b_other'] - est['difference']:.3f}) on the same "
+            f"contacts differ by {est['sigmas']:.1f} sigma: the facets are not the discs the "
+            "matched filter assumes (graded, curved, a film around them); b is biased",
         )
     split = checks.get("orientation_split")
     if split is not None and split["sigmas"] > thresholds["orientation_split_sigmas"]:

@@ -497,9 +497,10 @@ def _calibrate_facets(
 
 
 def _model_checks(
-    stack, contacts, selected, image_model, weight, centres, radii, calibration, fit_kw
+    stack, contacts, selected, image_model, weight, centres, radii, calibration, fit_kw, split
 ):
-    """The numbers of ``diagnostics`` and the warnings they raise."""
+    """The numbers of ``diagnostics`` and the warnings they raise (``split``: the other area
+    estimator's law, :func:`diagnostics.estimator_split`)."""
     from .calibration import NoiseModel
     from .contacts import facet_cylinder_mask
 
@@ -516,6 +517,7 @@ def _model_checks(
             contacts, selected, dict(fit_kw, n_bootstrap=min(fit_kw["n_bootstrap"], 300))
         ),
         facet_median_significance=float(np.median(contacts.significance[selected])),
+        estimator_split=split,
     )
     warnings = diagnostics.calibration_warnings(calibration) + diagnostics.result_warnings(checks)
     return checks, warnings
@@ -721,8 +723,32 @@ def fit_stack(stack, progress=True, **options):
         **fit_kw,
     )
     t = time.perf_counter()
+    # the other area estimator on the same droplets and contacts (a model check)
+    other_estimator = "integral" if opt["area_estimator"] == "matched" else "matched"
+    areas_other, _, _ = _measure(
+        stack,
+        c1,
+        r1,
+        res.weight,
+        facet_grey=facet_grey,
+        film={"mode": opt["film"]},
+        **dict(
+            {k: v for k, v in measure.items() if k != "film_mode"},
+            matched_rounds=2 if other_estimator == "matched" else 0,
+        ),
+    )
+    split = diagnostics.estimator_split(
+        dataclasses.replace(
+            after, area_mea_um2=areas_other.area_mea_um2, area_sigma_um2=areas_other.area_sigma_um2
+        ),
+        sel_after,
+        fit_after,
+        opt["area_estimator"],
+        other_estimator,
+        dict(fit_kw, n_bootstrap=min(fit_kw["n_bootstrap"], 300)),
+    )
     checks, warnings = _model_checks(
-        stack, after, sel_after, image_model, res.weight, c1, r1, calibration, fit_kw
+        stack, after, sel_after, image_model, res.weight, c1, r1, calibration, fit_kw, split
     )
     if any(w["code"] == "orientation_split" for w in warnings):
         # the two orientations' disagreement is a systematic error of b: widen by half of it

@@ -133,3 +133,5 @@ def test_other_fixture_plant_is_recovered_loosely(name, a, b):
     )
     assert abs(r.fit_after.area_exponent - b) < 0.15
     assert abs(r.fit_after.area_prefactor / a - 1) < 0.25
+    # its facets are the estimators' discs: the estimator check stays silent (0.56 sigma)
+    assert r.checks["estimator_split"]["sigmas"] < 3

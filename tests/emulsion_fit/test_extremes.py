@@ -139,3 +139,43 @@ def test_noise_free_and_monodisperse_stacks_are_fitted_without_warnings(synth_op
     if synth_options.get("photons_per_grey") == 0.0:
         assert r.calibration["noise_model"]["gain"] == 0.0
         assert r.calibration["noise_model"]["offset_grey2"] < 1 / 12  # rounding only
+
+
+def test_estimator_split_is_silent_when_both_estimators_read_the_areas_and_fires_otherwise():
+    """Two area estimators of the same contacts: reading the same areas to within their
+    noise, their exponents agree; one that stretches the small facets (a rim or film
+    deficit) moves b by several sigma and warns."""
+    from types import SimpleNamespace
+
+    from emulsion_fit.diagnostics import estimator_split, result_warnings
+    from emulsion_fit.fit import fit_power_law
+
+    rng = np.random.default_rng(7)
+    true = np.exp(rng.uniform(np.log(0.2), np.log(3.0), 300))
+    a_cal = 2.67 * true**0.78 * np.exp(rng.normal(0, 0.1, true.size))
+    sigma = np.full(true.size, 0.03)
+
+    def contacts(area):
+        return SimpleNamespace(
+            area_mea_um2=area,
+            area_cal_um2=a_cal,
+            area_sigma_um2=sigma,
+            area_cal_sigma_um2=0.05 * a_cal,
+        )
+
+    kw = dict(n_bootstrap=200, seed=0)
+    matched = true + rng.normal(0, 0.03, true.size)
+    fit = fit_power_law(matched, a_cal, sigma, sigma_area_cal_um2=0.05 * a_cal, **kw)
+    selected = np.ones(true.size, bool)
+    same = estimator_split(
+        contacts(true + rng.normal(0, 0.03, true.size)), selected, fit, "matched", "integral", kw
+    )
+    assert same["sigmas"] < 3 and not result_warnings({"estimator_split": same})
+    stretched = estimator_split(contacts(true**1.25), selected, fit, "matched", "integral", kw)
+    assert stretched["difference"] == pytest.approx(0.78 / 1.25 - 0.78, abs=0.03)
+    assert stretched["sigmas"] > 3
+    assert [w["code"] for w in result_warnings({"estimator_split": stretched})] == [
+        "estimator_split"
+    ]
+    # the conservative error: independent intervals in quadrature
+    assert estimator_split(contacts(matched), selected, fit, "m", "i", kw)["sigmas"] < 1e-6
