@@ -219,7 +219,7 @@ def _fit_or_none(contacts, selected, fit_kw):
             sigma_area_cal_um2=None if sc is None else sc[selected],
             **fit_kw,
         )
-    except StackError:
+    except (StackError, ValueError):  # a degenerate fit must not cost the law
         return None
 
 

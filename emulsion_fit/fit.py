@@ -65,7 +65,10 @@ def _effective_variance_fit(A_m, A_c, sA, sAc, start=None, n_iter=6):
             mu = np.exp((np.log(A_c) - ll) / bb)
             return (A_m - mu) / sq
 
-        sol = least_squares(resid, [b, la], bounds=([0.2, -10], [5.0, 10]), x_scale=[0.1, 0.1])
+        # a start outside the bounds (degenerate data: facets below the noise) is moved in
+        lower, upper = np.array([0.2, -10.0]), np.array([5.0, 10.0])
+        start = np.clip([b, la], lower + 1e-9, upper - 1e-9)
+        sol = least_squares(resid, start, bounds=(lower, upper), x_scale=[0.1, 0.1])
         b, la = sol.x
         mu = np.exp((np.log(A_c) - la) / b)
         # moment condition for the scatter: sum r^2 / v = N - 2, solved by bisection in s^2

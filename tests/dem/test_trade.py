@@ -120,7 +120,7 @@ def test_dem_trade_refuses_a_bad_grid_with_status_2_and_one_line(tmp_path, capsy
     assert "\n" not in err and "seeds = [3, 3]: lists a seed twice" in err
 
 
-@pytest.mark.parametrize("name", ["default", "larger"])
+@pytest.mark.parametrize("name", ["default", "emulsion", "larger"])
 def test_the_bundled_grids_are_valid(name):
     grid = load_trade(TRADES / f"{name}.toml")
     assert grid.points[0].name == "reference" and grid.points[1].name == "baseline"

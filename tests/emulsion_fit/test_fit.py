@@ -79,3 +79,12 @@ def test_bootstrap_interval_covers_truth_at_roughly_nominal_rate():
 def test_too_few_contacts_is_an_error():
     with pytest.raises(StackError, match="usable contacts"):
         fit_power_law(np.array([1.0, 2.0]), np.array([1.0, 2.0]))
+
+
+def test_a_start_outside_the_exponent_bounds_gives_a_fit_at_the_bound_not_an_error():
+    # the effective-variance start comes from a log-log regression, which degenerate data
+    # (facets below the noise) can put past b = 5; the fit then stops at the bound, flagged
+    A = np.geomspace(0.5, 2, 40)
+    noisy = A**8 * np.exp(np.random.default_rng(0).normal(0, 0.05, A.size))
+    f = fit_power_law(A, noisy, np.full(A.size, 0.01), n_bootstrap=20)
+    assert f.area_exponent == pytest.approx(5.0) and f.at_bound
