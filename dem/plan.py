@@ -19,10 +19,9 @@ A plan reads a scene (or a study) and reports
   (:data:`TRADE_TABLE`, ``dem trade``), where the error of the answers is known.
 
 The relaxation ends at its verdict, which depends on how far the packing lies from phi_c
-and cannot be known before the run. The point forecast takes the lengths measured in this
-project's studies, by distance from phi_c (:data:`EXPECTED_WINDOWS`); the plan also
-reports both ends of the range, and uses the whole budget for packings that lie near the
-law's typical phi_c.
+and cannot be known before the run. The point forecast takes the mean length measured in
+this project's trade studies at the packing's distance from the law's typical phi_c
+(:data:`RELAXATION_WINDOWS`); the plan also reports both ends of the range.
 """
 
 from __future__ import annotations
@@ -121,26 +120,33 @@ COVERED_REGION = (
 # NEAR_PHI_C of it may relax for its whole budget (critical slowing down). None: not measured.
 TYPICAL_PHI_C = {"frictionless": 0.635, "mu_0.3_and_above": 0.567, "mu_inf": 0.537}
 NEAR_PHI_C = 0.01
-# Length of a relaxation in windows (relaxation_steps / window_steps, as the study index
-# records it) by the distance of phi from phi_c, over the 6 study directories run here
-# (quick preset, docs/measurements studies, the tiny study; windows of 3000-10^4 steps).
-# Jammed packings, median [quartiles]: frictionless 4.1 [2.6, 7.5] at 0.005-0.02 above
-# phi_c, 1.7 [1.4, 1.8] at 0.02-0.04, 1.4 [1.2, 2.5] beyond; with friction 1.2 [1.0, 1.4]
-# at 0.005-0.02, 1.0 beyond. Unjammed: frictionless 1.2 [1.1, 2.5], with friction 2.2
-# [1.2, 3.4]. Within NEAR_PHI_C of phi_c, undecided packings use the whole budget. The
-# forecast takes a value between median and upper quartile; a first verdict is never
-# possible before one window (steps_min).
-EXPECTED_WINDOWS = {
-    # (frictional, band): windows; bands: "above" (0.01-0.02 over phi_c), "far_above"
-    # (beyond), "below" (more than 0.01 under phi_c), "unknown" (no typical phi_c)
-    (False, "above"): 5.0,
-    (False, "far_above"): 2.0,
-    (False, "below"): 2.0,
-    (True, "above"): 1.5,
-    (True, "far_above"): 1.0,
-    (True, "below"): 3.0,
-    (True, "unknown"): 1.5,
+# Mean length of a relaxation in windows (relaxation_steps / window_steps) by the distance
+# of phi from the series' own phi_c (its bracket's midpoint), measured over the trade grids
+# run here (dem/data/trades/default.toml and emulsion.toml; docs/measurements/
+# relaxation_windows.py regenerates them: 29 studies, 521 packings, N = 250-1000, windows of
+# 5000 and 10^4 steps, damped relaxations within budgets of 40 windows; FIRE from 2 studies,
+# 29 packings). Critical slowing down: a damped frictionless packing 0.002-0.005 above phi_c
+# relaxes for 21 windows on average, 0.03 above it for 1.7. Within RELAXATION_EDGES' middle
+# interval (|phi - phi_c| < 0.002) most packings stay undecided and use their whole budget:
+# 0.88-0.92 of a 40-window budget and all of a 20-window one, so that interval is the budget.
+RELAXATION_EDGES = (-0.03, -0.01, -0.005, -0.002, 0.002, 0.005, 0.01, 0.03)
+BUDGET = math.inf  # "the whole budget"
+RELAXATION_WINDOWS = {
+    # (frictional, method): the mean in each interval of phi - phi_c between the edges,
+    # from below -0.03 to above +0.03 (an interval without packings takes its neighbour's)
+    (False, "damped"): (6.3, 6.3, 21.6, 25.1, BUDGET, 20.7, 12.7, 6.7, 1.7),
+    (False, "fire"): (1.3, 1.3, 1.7, 1.7, 3.0, 1.8, 2.0, 1.4, 1.1),
+    (True, "damped"): (1.3, 4.5, 24.2, 31.9, BUDGET, 17.2, 3.8, 1.6, 1.0),
 }
+# 0 < mu < 0.3 has no typical phi_c here: a frictional relaxation's median, 1.5 windows
+UNKNOWN_PHI_C_WINDOWS = 1.5
+# A study's packings within this distance of phi_c stay undecided (measured above: 68-91 %
+# of those within 0.002, 28-29 % at 0.002-0.005, none beyond 0.01); the compression's
+# onset of rigidity (where a study centres its scan, dem.study.runner.ISOSTATIC_Z) lies at
+# phi_c + ONSET_FROM_PHI_C (the same studies: -0.043 [-0.047, -0.031] with friction,
+# +0.005 [-0.006, +0.020] without).
+UNDECIDED_HALF_WIDTH = 0.002
+ONSET_FROM_PHI_C = {False: 0.005, True: -0.043}
 # Below this phi the compressing gas has few contacts: its steps cost less than dense ones.
 GAS_PHI = 0.5
 
@@ -228,18 +234,20 @@ def _first_sample_after(step, every):
     return (step // every + 1) * every
 
 
-def relaxation_band(law, phi) -> str:
-    """Where ``phi`` lies from the law's typical phi_c (:data:`TYPICAL_PHI_C`): ``"near"``
-    (within :data:`NEAR_PHI_C`), ``"above"`` (up to 0.02 over), ``"far_above"``, ``"below"``
-    or ``"unknown"`` (0 < mu < 0.3, not measured)."""
+def relaxation_windows(law, phi, method="damped") -> float:
+    """The mean relaxation length (windows) of a packing at ``phi`` measured at its distance
+    from the law's typical phi_c (:data:`RELAXATION_WINDOWS`); ``inf`` for the whole budget."""
     phi_c = _typical_phi_c(law)
     if phi_c is None:
-        return "unknown"
-    if abs(phi - phi_c) < NEAR_PHI_C:
-        return "near"
-    if phi < phi_c:
-        return "below"
-    return "above" if phi - phi_c <= 0.02 else "far_above"
+        return UNKNOWN_PHI_C_WINDOWS
+    interval = int(np.searchsorted(RELAXATION_EDGES, phi - phi_c, side="right"))
+    return RELAXATION_WINDOWS[(law.frictional, method)][interval]
+
+
+def near_phi_c(law, phi) -> bool:
+    """Whether ``phi`` lies within :data:`NEAR_PHI_C` of the law's typical phi_c."""
+    phi_c = _typical_phi_c(law)
+    return phi_c is not None and abs(phi - phi_c) < NEAR_PHI_C
 
 
 def relaxation_samples(n_compress, every, steps) -> int:
@@ -282,12 +290,9 @@ def stage_steps(scene: Scene, radius, initial_box_length) -> dict:
     span = max(math.ceil(rx.window_steps / every), 2) * every
     earliest = min(budget, first + span - n_compress)
     law = scene.contact_law()
-    band = relaxation_band(law, scene.protocol.target_phi)
-    if band == "near":
-        expected = budget
-    else:
-        windows = EXPECTED_WINDOWS[(law.frictional, band)]
-        expected = min(budget, max(earliest, round(windows * rx.window_steps)))
+    windows = relaxation_windows(law, scene.protocol.target_phi, rx.method)
+    expected = budget if math.isinf(windows) else round(windows * rx.window_steps)
+    expected = min(budget, max(earliest, expected))
 
     def relax_samples(steps):
         return relaxation_samples(n_compress, every, steps)
@@ -302,7 +307,8 @@ def stage_steps(scene: Scene, radius, initial_box_length) -> dict:
             + [{"steps": 1, "box_step_m": "to target_phi"}],
         },
         "relaxation": {
-            "phi_band": band,
+            "near_phi_c": near_phi_c(law, scene.protocol.target_phi),
+            "expected_windows": windows,
             "steps_min": earliest,
             "steps_expected": expected,
             "steps_max": budget,
@@ -815,9 +821,8 @@ def plan_scene(
         Measure this machine's rates anew instead of reading the cache.
     calibration : dict, optional
         Costs from :func:`calibrate` to use instead of the cache.
-    relaxation : {"expected", "max", "min", "mid"}
-        Which relaxation length ``forecast_wall_s`` assumes ("mid": halfway between the
-        expected length and the budget).
+    relaxation : {"expected", "max", "min"}
+        Which relaxation length ``forecast_wall_s`` assumes.
     radii_and_box : tuple, optional
         ``(radius (N,) m, initial box length m)`` of the scene's gas, when known (the
         packings of a study series share their compression's).
@@ -853,19 +858,18 @@ def plan_scene(
     )
     warnings = knob_warnings(scene)
     phi_c = _typical_phi_c(law)
-    near = rx["phi_band"] == "near"
-    if near:
+    if rx["near_phi_c"]:
+        windows = rx["expected_windows"]
+        mean = "its whole budget" if math.isinf(windows) else f"{windows:g} windows"
         warnings.append(
             f"target_phi = {scene.protocol.target_phi:g} lies within {NEAR_PHI_C:g} of this "
             f"law's typical phi_c ~ {phi_c:g}: the relaxation slows down critically and may "
-            f"use its whole budget ({rx['steps_max']} steps; the forecast assumes it does)"
+            f"use its whole budget ({rx['steps_max']} steps; the forecast takes the mean "
+            f"measured at this distance, {mean})"
         )
 
     def total(which):
-        if which == "mid":  # halfway between the expected length and the budget
-            relax_steps = (rx["steps_expected"] + rx["steps_max"]) // 2
-        else:
-            relax_steps = rx[f"steps_{which}"]
+        relax_steps = rx[f"steps_{which}"]
         samples = relaxation_samples(c["steps"], steps["sample_interval_steps"], relax_steps)
         relax_s = relax_steps * dense_step + samples * sample
         end = c["steps"] + relax_steps
@@ -979,41 +983,19 @@ def _study_jobs(study, series, recalibrate, calibrations, threads_per_worker):
     )
     write_s = _cost(calibration["write"], n)
 
-    def packing(phi, near):
-        p = plan_scene(
-            scene(phi), threads, calibration=calibration, relaxation=near, radii_and_box=gas
-        )
+    def packing(phi):
+        p = plan_scene(scene(phi), threads, calibration=calibration, radii_and_box=gas)
         rx = p["stages"]["relaxation"]
         writes = rx["steps_forecast"] // base.run.checkpoint_interval_steps + 1
-        return resumed_s + rx["wall_s"] + writes * write_s
+        return resumed_s + rx["wall_s"] + writes * write_s, rx["steps_forecast"]
 
-    batches, roles = [[compression_s]], {}
-
-    def add(role, phis, relaxation):
-        if phis:
-            batches.append([packing(p, relaxation) for p in phis])
-            roles[role] = roles.get(role, 0) + len(phis)
-
-    if series.targets is not None:
-        add("target", list(series.targets), "expected")
-    else:
-        phi_c = _typical_phi_c(law) or 0.6
-        step = study.scan_step
-        # the scan lies around phi_c by design, and its packings relax longer than a scene's
-        # expected length (tiny study: a mean of 19.7k steps of a 40k budget): halfway to
-        # the budget; four packings and one widening of two
-        scan = [phi_c + k * step for k in (-2, -1, 0, 1)]
-        add("scan", [p for p in scan if p <= series.phi_max], "mid")
-        add("scan", [p for p in (phi_c + 2 * step, phi_c + 3 * step) if p <= series.phi_max], "mid")
-        # bisection of a bracket one scan step wide down to phi_resolution; an undecided
-        # midpoint (most are, near phi_c) is stepped around: two packings instead of one
-        halvings = max(0, math.ceil(math.log2(step / study.phi_resolution)))
-        for k in range(halvings):
-            add("bisection", [phi_c] * (2 if k < study.max_undecided else 1), "max")
-        # the ladder, from phi_c + delta_phi_min up: halfway to the budget as the scan
-        # (tiny study: 17.0k steps of 40k)
-        ladder = [phi_c + d for d in study.ladder.deltas()]
-        add("ladder", [p for p in ladder if p <= series.phi_max], "mid")
+    batches, roles, relaxation_steps = [[compression_s]], {}, 0
+    for batch in _driver_batches(study, series, law_file, law):
+        costs = [packing(phi) for phi, _ in batch]
+        batches.append([wall for wall, _ in costs])
+        relaxation_steps += sum(steps for _, steps in costs)
+        for _, role in batch:
+            roles[role] = roles.get(role, 0) + 1
     return {
         "series": series.key,
         "law": law.name,
@@ -1024,12 +1006,51 @@ def _study_jobs(study, series, recalibrate, calibrations, threads_per_worker):
         "packings": sum(roles.values()),
         "roles": roles,
         "compression_steps": compression["stages"]["compression"]["steps"],
+        "relaxation_steps": relaxation_steps,
         "work_s": sum(sum(b) for b in batches),
         "memory_bytes": compression["memory_bytes"],
         "calibration_source": source,
         # the series' own scene: the compress-only one has no relaxation (max_steps = 0)
         "warnings": knob_warnings(base),
     }
+
+
+def _driver_batches(study, series, law_file, law):
+    """The batches of (phi, role) that the study's own series driver
+    (:class:`dem.study.runner.SeriesDriver`) asks for when every packing ends as a model of
+    the measured studies says: phi_c at the law's typical value, undecided within
+    :data:`UNDECIDED_HALF_WIDTH` of it, the compression's onset at
+    :data:`ONSET_FROM_PHI_C` from it."""
+    from .study.runner import SeriesDriver
+
+    phi_c = _typical_phi_c(law) or TYPICAL_PHI_C["mu_0.3_and_above"]
+    driver = SeriesDriver(study, series, Path(tempfile.gettempdir()), law_file)
+    jobs = driver.jobs()
+    next(jobs)  # the compression
+    summary = {
+        "onset_phi": phi_c + ONSET_FROM_PHI_C[law.frictional],
+        "path_states": [(0, None)],
+        "phi_reached": series.phi_max,
+    }
+    batches = []
+    try:
+        batch = jobs.send([summary])
+        while True:
+            specs = [(job.spec["target_phi"], job.spec["role"]) for job in batch]
+            batches.append(specs)
+            rows = []
+            for phi, _ in specs:
+                d = phi - phi_c
+                verdict = (
+                    "undecided"
+                    if abs(d) < UNDECIDED_HALF_WIDTH
+                    else ("jammed" if d > 0 else "unjammed")
+                )
+                rows.append({"target_phi": phi, "phi": phi, "verdict": verdict})
+            batch = jobs.send(rows)
+    except StopIteration:
+        pass
+    return batches
 
 
 def _law_file_of(series):
@@ -1067,12 +1088,12 @@ def plan_study(study, workers=None, recalibrate=False) -> dict:
     """The forecast of a ``dem study``: the sum over its runs and the wall time on
     ``workers`` local processes (default: all cores, as ``dem study``).
 
-    The packings of an auto series are estimated, not known: six scan packings (four and
-    one widening), two per halving of a scan step down to phi_resolution while undecided
-    midpoints are stepped around (at most max_undecided, then one), relaxed for their whole
-    budget since they lie near phi_c, and the ladder; scan and ladder packings relax
-    halfway between a scene's expected length and the budget. On the tiny study of the
-    fixtures this counts 16 packings where the study ran 17.
+    The packings of an auto series are estimated, not known: the study's own series driver
+    decides them against a model of their outcomes (:func:`_driver_batches`), and each
+    relaxes for the mean length measured at its distance from phi_c
+    (:data:`RELAXATION_WINDOWS`). Over the 29 measured trade studies the forecast steps
+    are 0.59-1.58x those the packings took (median 0.96; before, 1.4-4x and 22x for FIRE);
+    on the tiny study of the fixtures, not among them, 439 300 forecast against 437 641.
     The makespan schedules the batches of the series on the workers, the earliest series
     first, much as :func:`dem.study.runner.run_study` does (a batch is handed out whole
     when it is ready), plus one start-up per worker.

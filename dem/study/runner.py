@@ -246,6 +246,7 @@ class SeriesDriver:
             "path_states": self.path_states,
             "series": s.key,
             "role": role,
+            "target_phi": phi,
         }
         return Job("packing", spec, f"{s.key} phi={phi:.5f}")
 

@@ -353,6 +353,38 @@ def test_study_forecast_sums_its_runs(monkeypatch):
     assert not any("max_steps = 0 " in w for w in series["warnings"])
 
 
+MEASURED_LENGTHS = ROOT / "docs" / "measurements" / "relaxation_lengths.csv"
+
+
+def test_study_relaxation_steps_within_2x_of_the_trade_studies(monkeypatch, tmp_path):
+    """The relaxation steps a study forecast counts (the study's own driver run against the
+    outcome model) against those its packings took, for every study of the measured trade
+    grids: granular and emulsion, N = 250-1000, two rates, loose budgets, FIRE. Machine-free:
+    steps, not seconds. The lengths per distance from phi_c come from these packings; the
+    packings' number and places come from the driver, and the typical phi_c and onset."""
+    import pandas as pd
+
+    from dem.study.trade import load_trade, point_directory, point_study
+
+    monkeypatch.setattr(plan, "rates", lambda *a, **k: (_fake_calibration(), "fake"))
+    measured = pd.read_csv(MEASURED_LENGTHS).groupby("study")["relaxation_steps"].sum()
+    ratios = {}
+    for grid_name in ("default", "emulsion"):
+        grid = load_trade(ROOT / "dem" / "data" / "trades" / f"{grid_name}.toml")
+        for system in grid.systems:
+            for point in grid.points:
+                for seed in set(grid.seeds) | set(grid.reference_seeds):
+                    key = str(point_directory(grid_name, system, point, seed))
+                    if key not in measured:
+                        continue
+                    study = point_study(grid, system, point, seed, tmp_path / key)
+                    forecast = plan.plan_study(study, workers=1)["series"][0]
+                    ratios[key] = forecast["relaxation_steps"] / measured[key]
+    assert len(ratios) >= 25, sorted(ratios)
+    outside = {k: round(r, 2) for k, r in ratios.items() if not 0.5 <= r <= 2.0}
+    assert not outside, outside
+
+
 # -- calibration cache, warnings, command line ----------------------------------------------
 def test_calibration_is_cached_per_machine_and_threads(monkeypatch, tmp_path):
     """The second request reads the cache; another thread count or --recalibrate measures."""
