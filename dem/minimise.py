@@ -26,6 +26,11 @@ _F_INC = 1.1
 _F_DEC = 0.5
 _ALPHA_START = 0.1
 _F_ALPHA = 0.99
+# the smallest step, in units of the engine's (Guenole et al., Comput. Mater. Sci. 175,
+# 109584, 2020; LAMMPS min_modify tmin): without it a gas, whose power F.v is never
+# positive, halves the step at every step down to 0 within ~1100 steps, and a packing of
+# the study at phi = 0.611 then blew up with non-finite positions
+_DT_MIN_FACTOR = 0.02
 
 
 @dataclass(frozen=True)
@@ -65,6 +70,7 @@ class Fire:
             raise ValueError("FIRE: max_time_step_factor must be >= 1")
         self.engine = engine
         self.base_time_step = engine.time_step
+        self.min_time_step = _DT_MIN_FACTOR * engine.time_step
         self.max_time_step = max_time_step_factor * engine.time_step
         self.restart()
 
@@ -86,7 +92,7 @@ class Fire:
                         engine.time_step = min(engine.time_step * _F_INC, self.max_time_step)
                         self.alpha *= _F_ALPHA
                 else:  # going uphill: steer stopped every particle
-                    engine.time_step *= _F_DEC
+                    engine.time_step = max(engine.time_step * _F_DEC, self.min_time_step)
                     self.alpha, self.downhill_steps = _ALPHA_START, 0
         finally:
             engine.damping_rate = damping

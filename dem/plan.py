@@ -16,7 +16,7 @@ A plan reads a scene (or a study) and reports
   and kernel sources);
 - **warnings** for knobs outside :data:`COVERED_REGION`, the region in which this code's
   speed and accuracy have been measured, and outside the points of the measured trade table
-  (:data:`TRADE_TABLE`, ``dem trade``), where the error of the answers is known.
+  (:data:`TRADE_TABLES`, ``dem trade``), where the error of the answers is known.
 
 The relaxation ends at its verdict, which depends on how far the packing lies from phi_c
 and cannot be known before the run. The point forecast takes the mean length measured in
@@ -716,9 +716,13 @@ def _typical_phi_c(law):
     return None
 
 
-#: the measured trade table (``dem trade``'s trade.csv of the bundled default grid, copied
-#: from docs/measurements/dem_trade.csv): the knob values whose answers' errors are measured
-TRADE_TABLE = Path(__file__).parent / "data" / "trades" / "default_measured.csv"
+#: the measured trade tables (``dem trade``'s trade.csv of the bundled grids, copied from
+#: docs/measurements/dem_trade.csv and dem_trade_emulsion.csv): the knob values whose
+#: answers' errors are measured
+TRADE_TABLES = tuple(
+    Path(__file__).parent / "data" / "trades" / f"{grid}_measured.csv"
+    for grid in ("default", "emulsion")
+)
 #: (table, field, the trade table's column) of the knobs compared with it
 TRADE_KNOBS = (
     ("particles", "count", "n_particles"),
@@ -730,20 +734,21 @@ TRADE_KNOBS = (
 )
 
 
-def outside_trade_table(scene: Scene, table=TRADE_TABLE) -> list[str]:
+def outside_trade_table(scene: Scene, tables=TRADE_TABLES) -> list[str]:
     """One line for every knob of ``scene`` outside the range of the measured trade points of
     its law family (same law, friction zero or not); one line if the family has none."""
     import pandas as pd
 
-    if not Path(table).exists():
+    tables = [Path(t) for t in tables if Path(t).exists()]
+    if not tables:
         return []
-    points = pd.read_csv(table)
+    points = pd.concat([pd.read_csv(t) for t in tables], ignore_index=True)
     c = scene.contact
     frictional = c.law == "hertz_mindlin" and c.friction != 0.0
     family = points[(points["law"] == c.law) & ((points["friction"] != 0.0) == frictional)]
     family = family[family["relaxation_method"] == scene.protocol.relaxation.method]
     what = f"{c.law}" + (f", mu = {c.friction:g}" if c.law == "hertz_mindlin" else "")
-    source = f"dem trade {Path(table).name}"
+    source = "dem trade " + ", ".join(t.name for t in tables)
     if family.empty:
         return [
             f"the trade table ({source}) has no point of this law ({what}) and relaxation "

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from dem import bench, laws, measure
-from dem.minimise import fire
+from dem.minimise import Fire, fire
 
 from .builders import GLASS, R_GRAIN, engine_for, overlapping_packing, paper_emulsion_law
 
@@ -59,6 +59,21 @@ def test_gas_is_already_in_equilibrium():
     x = np.array([[1.0, 1.0, 1.0], [5.0, 5.0, 5.0]]) * R_GRAIN
     result = fire(engine_for(x, np.full(2, R_GRAIN), 10 * R_GRAIN, LINEAR))
     assert result == type(result)(0, 0.0, True)
+
+
+def test_moving_gas_keeps_its_step_above_the_floor():
+    """A gas never has positive power, so every FIRE step is 'uphill' and halves the step:
+    it stops at 0.02 of the engine's step (it reached 0 within 1100 steps before, and a
+    study's packing at phi = 0.611 then blew up). The drifting spheres stop and stay put."""
+    x = np.array([[1.0, 1.0, 1.0], [5.0, 5.0, 5.0], [3.0, 7.0, 2.0]]) * R_GRAIN
+    engine = engine_for(x, np.full(3, R_GRAIN), 10 * R_GRAIN, LINEAR)
+    engine.state.velocity[:] = np.random.default_rng(1).normal(size=(3, 3)) * 1e-3
+    dt = engine.time_step
+    stepper = Fire(engine)
+    stepper.advance(3000)
+    assert engine.time_step == pytest.approx(0.02 * dt)
+    assert np.isfinite(engine.state.position).all()
+    np.testing.assert_array_equal(engine.state.velocity, 0.0)
 
 
 def test_frictional_law_is_refused():

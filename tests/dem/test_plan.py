@@ -431,7 +431,7 @@ def test_knobs_outside_the_trade_tables_points_warn(tmp_path):
     )
 
     def lines(**knobs):
-        return plan.outside_trade_table(parse_scene(scene_text(**knobs)), table)
+        return plan.outside_trade_table(parse_scene(scene_text(**knobs)), [table])
 
     inside = dict(law="hertz_mindlin", count=500, rate=1e-5, max_steps=100000, window=5000)
     assert lines(**inside) == []
@@ -444,12 +444,13 @@ def test_knobs_outside_the_trade_tables_points_warn(tmp_path):
     assert "no point of this law (hertz_mindlin, mu = 0)" in line
     (line,) = lines(law="emulsion")
     assert "no point of this law (emulsion)" in line
-    # the shipped table (dem trade's trade.csv) has every column the plan reads
+    # the shipped tables (dem trade's trade.csv) have every column the plan reads
     import pandas as pd
 
-    shipped = pd.read_csv(plan.TRADE_TABLE)
-    assert set(columns + ["law", "friction", "relaxation_method"]) <= set(shipped.columns)
-    assert len(shipped) >= 2
+    for path in plan.TRADE_TABLES:
+        shipped = pd.read_csv(path)
+        assert set(columns + ["law", "friction", "relaxation_method"]) <= set(shipped.columns)
+        assert len(shipped) >= 2
 
 
 def test_json_has_the_forecast_keys(monkeypatch, capsys):
