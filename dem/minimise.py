@@ -28,8 +28,8 @@ _ALPHA_START = 0.1
 _F_ALPHA = 0.99
 # the smallest step, in units of the engine's (Guenole et al., Comput. Mater. Sci. 175,
 # 109584, 2020; LAMMPS min_modify tmin): without it a gas, whose power F.v is never
-# positive, halves the step at every step down to 0 within ~1100 steps, and a packing of
-# the study at phi = 0.611 then blew up with non-finite positions
+# positive, halves the step at every step down to 0 within ~1100 steps, and an unjamming
+# packing's relaxation stops moving for good
 _DT_MIN_FACTOR = 0.02
 
 

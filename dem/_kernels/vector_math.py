@@ -47,7 +47,12 @@ def power_table(p):
     biased = np.arange(_EXPONENTS)
     with np.errstate(over="ignore", under="ignore"):
         table[:_EXPONENTS] = _exact_powers(2.0, (biased - 1023).astype(float), p)
-    table[0] = table[_EXPONENTS - 1] = np.nan  # subnormals, inf and nan: outside the domain
+    # zero and subnormals give 0: the force multiplies the power by the overlap, and for
+    # the laws' p > -1 that product underflows to 0 anyway, whereas NaN here made the force
+    # of a pair that touches by the squared-distance test with an overlap rounded to 0 NaN
+    # (a study's emulsion packing blew up so, while unjamming); inf and nan stay outside
+    table[0] = 0.0
+    table[_EXPONENTS - 1] = np.nan
     coefficient = 1.0
     for k in range(_SERIES):
         coefficient *= (p - k) / (k + 1)  # the series' own terms are far below its rounding
@@ -81,8 +86,9 @@ def _exact_powers(base, scale, p):
 
 @njit(cache=True, error_model="numpy", fastmath=FAST)
 def power_block(x, table, out, m, mantissa):
-    """out[:m] = x[:m] ** p for x > 0, with ``table = power_table(p)``; ``mantissa``:
-    float64 scratch of size >= m."""
+    """out[:m] = x[:m] ** p for x >= 0 (0 for zero and subnormal x, see
+    :func:`power_table`), with ``table = power_table(p)``; ``mantissa``: float64 scratch of
+    size >= m."""
     bits = x.view(np.int64)
     mantissa_bits = mantissa.view(np.int64)
     for c in range(m):

@@ -106,6 +106,29 @@ def test_pair_force_at_overlap_1e_minus_9_radius_in_a_box_of_1e3_diameters(name,
     assert pressure / (virial / (3 * BIG_BOX**3)) - 1 == pytest.approx(0, abs=bound)
 
 
+@pytest.mark.parametrize("name", ["hertz", "emulsion", "linear"])
+def test_a_pair_touching_with_an_overlap_rounded_to_zero_has_zero_force(name):
+    """|x_i - x_j|^2 < (R_i + R_j)^2 (the kernel's contact test) while sqrt of it rounds to
+    R_i + R_j: the overlap is exactly 0. The emulsion law's power of 0 was NaN, so the force
+    was; an unjamming emulsion packing of a study blew up so (non-finite velocities)."""
+    r = np.full(2, 1e-6)
+    # two droplets of that study's packing at the step its forces went NaN
+    x = np.array(
+        [
+            [2.7590044650453063e-06, 7.137880397586037e-06, 8.216593149361942e-06],
+            [3.092422438615128e-06, 9.038917766182872e-06, 7.692294209730156e-06],
+        ]
+    )
+    d = x[0] - x[1]
+    assert d[0] * d[0] + d[1] * d[1] + d[2] * d[2] < (2 * r[0]) ** 2
+    assert math.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2]) == 2 * r[0]
+    law = _law(name)
+    e = engine_for(x, r, 1.491609697543755e-05, law, density=1000.0)
+    np.testing.assert_array_equal(e.state.force, 0.0)
+    e.advance(10)
+    assert np.isfinite(e.state.position).all() and np.isfinite(e.state.velocity).all()
+
+
 PHI_FCC = math.pi / (3 * math.sqrt(2))  # touching face-centred cubic spheres
 
 

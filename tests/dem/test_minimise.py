@@ -63,8 +63,8 @@ def test_gas_is_already_in_equilibrium():
 
 def test_moving_gas_keeps_its_step_above_the_floor():
     """A gas never has positive power, so every FIRE step is 'uphill' and halves the step:
-    it stops at 0.02 of the engine's step (it reached 0 within 1100 steps before, and a
-    study's packing at phi = 0.611 then blew up). The drifting spheres stop and stay put."""
+    it stops at 0.02 of the engine's step (it reached 0 within 1100 steps before). The
+    drifting spheres stop and stay put."""
     x = np.array([[1.0, 1.0, 1.0], [5.0, 5.0, 5.0], [3.0, 7.0, 2.0]]) * R_GRAIN
     engine = engine_for(x, np.full(3, R_GRAIN), 10 * R_GRAIN, LINEAR)
     engine.state.velocity[:] = np.random.default_rng(1).normal(size=(3, 3)) * 1e-3

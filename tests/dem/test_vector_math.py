@@ -19,3 +19,15 @@ def test_power_block_matches_numpy_power(p):
     exact = np.power(x.astype(np.longdouble), np.longdouble(p))
     # three roundings: the table's 2^(e p), its m0^p and the product
     assert np.max(np.abs(out - exact) / exact) < 1e-15
+
+
+@pytest.mark.parametrize("p", [-0.5, 0.282, 0.5, 2.3])
+def test_power_of_zero_and_subnormals_is_zero_and_of_inf_nan(p):
+    """The force multiplies the power by the overlap, so 0 stands for x**p where x is 0 or
+    subnormal (the product underflows for p > -1); a non-finite x gives NaN, for the
+    blow-up checks."""
+    x = np.array([0.0, 5e-324, 1e-310, np.inf, np.nan, 1.0])
+    out = np.empty_like(x)
+    power_block(x, power_table(p), out, len(x), np.empty_like(x))
+    np.testing.assert_array_equal(out[:3], 0.0)
+    assert np.isnan(out[3]) and np.isnan(out[4]) and out[5] == pytest.approx(1.0, rel=1e-15)
