@@ -123,20 +123,20 @@ NEAR_PHI_C = 0.01
 # Mean length of a relaxation in windows (relaxation_steps / window_steps) by the distance
 # of phi from the series' own phi_c (its bracket's midpoint), measured over the trade grids
 # run here (dem/data/trades/default.toml and emulsion.toml; docs/measurements/
-# relaxation_windows.py regenerates them: 29 studies, 521 packings, N = 250-1000, windows of
+# relaxation_windows.py regenerates them: 32 studies, 573 packings, N = 250-1000, windows of
 # 5000 and 10^4 steps, damped relaxations within budgets of 40 windows; FIRE from 2 studies,
-# 29 packings). Critical slowing down: a damped frictionless packing 0.002-0.005 above phi_c
-# relaxes for 21 windows on average, 0.03 above it for 1.7. Within RELAXATION_EDGES' middle
+# 28 packings). Critical slowing down: a damped frictionless packing 0.002-0.005 above phi_c
+# relaxes for 23 windows on average, 0.03 above it for 1.8. Within RELAXATION_EDGES' middle
 # interval (|phi - phi_c| < 0.002) most packings stay undecided and use their whole budget:
-# 0.88-0.92 of a 40-window budget and all of a 20-window one, so that interval is the budget.
+# 0.90-0.93 of a 40-window budget and all of a 20-window one, so that interval is the budget.
 RELAXATION_EDGES = (-0.03, -0.01, -0.005, -0.002, 0.002, 0.005, 0.01, 0.03)
 BUDGET = math.inf  # "the whole budget"
 RELAXATION_WINDOWS = {
     # (frictional, method): the mean in each interval of phi - phi_c between the edges,
     # from below -0.03 to above +0.03 (an interval without packings takes its neighbour's)
-    (False, "damped"): (6.3, 6.3, 21.6, 25.1, BUDGET, 20.7, 12.7, 6.7, 1.7),
-    (False, "fire"): (1.3, 1.3, 1.7, 1.7, 3.0, 1.8, 2.0, 1.4, 1.1),
-    (True, "damped"): (1.3, 4.5, 24.2, 31.9, BUDGET, 17.2, 3.8, 1.6, 1.0),
+    (False, "damped"): (6.1, 6.1, 19.9, 27.3, BUDGET, 22.7, 16.6, 7.0, 1.8),
+    (False, "fire"): (1.3, 1.3, 2.3, 2.3, 3.0, 1.8, 2.0, 1.4, 1.1),
+    (True, "damped"): (1.3, 4.4, 25.0, 32.2, BUDGET, 17.7, 4.2, 1.5, 1.0),
 }
 # 0 < mu < 0.3 has no typical phi_c here: a frictional relaxation's median, 1.5 windows
 UNKNOWN_PHI_C_WINDOWS = 1.5
@@ -417,7 +417,7 @@ def memory_forecast(scene: Scene, threads: int, n_samples: int) -> dict:
 
 # -- calibration -----------------------------------------------------------------------------
 CALIBRATION_SIZES = (128, 1000)
-CALIBRATION_VERSION = 2
+CALIBRATION_VERSION = 3
 _FAMILY_SCENE = {
     "frictional": (
         "radius_m = 1e-4\ndensity_kg_per_m3 = 2000.0",
@@ -512,13 +512,16 @@ def _timed_run(scene, write_to=None):
     start_s = time.perf_counter() - t0
     engine = run.engine
     advance = engine.advance
-    calls = {"gas": [], "dense": []}
+    calls = {"gas": [], "dense": [], "relax": []}
     writes = []
     volume = 4.0 / 3.0 * math.pi * float(np.sum(run.state.radius**3))
 
     def timed(n_steps, box_step=0.0):
         s = run.state
-        phase = "gas" if s.stage == "compress" and volume / s.box_length**3 < GAS_PHI else "dense"
+        if s.stage != "compress":
+            phase = "relax"  # a fixed box: few neighbour-list rebuilds
+        else:
+            phase = "gas" if volume / s.box_length**3 < GAS_PHI else "dense"
         a = time.perf_counter()
         advance(n_steps, box_step)
         calls[phase].append((n_steps, time.perf_counter() - a))
@@ -543,6 +546,7 @@ def _timed_run(scene, write_to=None):
                 writes.append(time.perf_counter() - a)
     gas_step, gas_mean, gas_spread = _step_s(calls["gas"])
     dense_step, dense_mean, dense_spread = _step_s(calls["dense"])
+    relax_step, relax_mean, relax_spread = _step_s(calls["relax"])
     stepping = sum(w for c in calls.values() for _, w in c)
     return {
         "n_particles": run.state.n_particles,
@@ -554,7 +558,10 @@ def _timed_run(scene, write_to=None):
         "dense_step_s": dense_step,
         "gas_step_mean_s": gas_mean,
         "dense_step_mean_s": dense_mean,
-        "mean_over_median": max(gas_spread, dense_spread),
+        "relax_steps": sum(k for k, _ in calls["relax"]),
+        "relax_step_s": relax_step,
+        "relax_step_mean_s": relax_mean,
+        "mean_over_median": float(np.nanmax([gas_spread, dense_spread, relax_spread])),
         "samples": samples,
         # measurements, checks, the copy of the last good state, the verdict
         "per_sample_s": max(0.0, execute_s - stepping - in_run_writes) / samples,
@@ -569,10 +576,12 @@ def own_costs(measured: dict) -> dict:
     machine whose load changes from minute to minute."""
     dense = measured["dense_step_mean_s"]
     gas = measured["gas_step_mean_s"] if measured["gas_steps"] else dense
+    relax = measured["relax_step_mean_s"] if measured["relax_steps"] else dense
     return {
         # plain means: the run's wall time holds every call, slow ones included
         "gas_step": [gas, 0.0],
         "dense_step": [dense, 0.0],
+        "relax_step": [relax, 0.0],
         "sample": [measured["per_sample_s"], 0.0],
         "write": [measured["write_s"], 0.0],
         "start": [measured["start_s"], 0.0],
@@ -618,8 +627,9 @@ def calibrate(family, threads, startup=True) -> dict:
     """Measure this machine's costs for ``family`` at ``threads`` (a few seconds).
 
     Runs the calibration protocol (:func:`calibration_scene_text`) at two sizes,
-    :data:`CALIBRATION_SIZES`, timing the engine's steps in the gas (phi < :data:`GAS_PHI`)
-    and in the dense packing (compression beyond it and relaxation), the per-sample work of
+    :data:`CALIBRATION_SIZES`, timing the engine's steps in the gas (phi < :data:`GAS_PHI`),
+    in the dense compression (with its neighbour-list rebuilds) and in the relaxation at
+    fixed box (1000 steps, the figure every relaxation forecast uses), the per-sample work of
     the protocol (measurements, checks, the copy of the last good state, the verdict), one
     checkpoint write and the placement of the gas; each cost is a line a + b N through the
     two sizes. A fresh process running a tiny scene gives the start-up time (unless
@@ -628,8 +638,8 @@ def calibrate(family, threads, startup=True) -> dict:
     Returns
     -------
     dict
-        Per cost ``[a (s), b (s per particle)]``: ``gas_step``, ``dense_step``, ``sample``,
-        ``write``, ``start``; ``startup_s``; the measured points; the load average and time
+        Per cost ``[a (s), b (s per particle)]``: ``gas_step``, ``dense_step``,
+        ``relax_step``, ``sample``, ``write``, ``start``; ``startup_s``; the measured points; the load average and time
         of the calibration.
     """
     # warm the kernels (loading them from the cache is start-up time, not step time)
@@ -643,6 +653,7 @@ def calibrate(family, threads, startup=True) -> dict:
     for key, value in (
         ("gas_step", lambda m: m["gas_step_s"]),
         ("dense_step", lambda m: m["dense_step_s"]),
+        ("relax_step", lambda m: m["relax_step_s"]),
         ("sample", lambda m: m["per_sample_s"]),
         ("write", lambda m: m["write_s"]),
         ("start", lambda m: m["start_s"]),
@@ -855,6 +866,7 @@ def plan_scene(
     c, rx = steps["compression"], steps["relaxation"]
     gas_step = _cost(calibration["gas_step"], n)
     dense_step = _cost(calibration["dense_step"], n)
+    relax_step = _cost(calibration["relax_step"], n)
     sample = _cost(calibration["sample"], n)
     write = _cost(calibration["write"], n)
     start = calibration["startup_s"] + _cost(calibration["start"], n)
@@ -876,7 +888,7 @@ def plan_scene(
     def total(which):
         relax_steps = rx[f"steps_{which}"]
         samples = relaxation_samples(c["steps"], steps["sample_interval_steps"], relax_steps)
-        relax_s = relax_steps * dense_step + samples * sample
+        relax_s = relax_steps * relax_step + samples * sample
         end = c["steps"] + relax_steps
         writes = end // steps["checkpoint_interval_steps"] + 1
         return relax_s, writes, start + compression_s + relax_s + writes * write, relax_steps
@@ -933,9 +945,14 @@ def plan_scene(
         "memory": memory,
         "calibration_source": source,
         "calibration": {
-            k: calibration[k] for k in ("gas_step", "dense_step", "sample", "write", "start")
+            k: calibration[k]
+            for k in ("gas_step", "dense_step", "relax_step", "sample", "write", "start")
         },
-        "rates_particle_steps_per_s": {"gas": n / gas_step, "dense": n / dense_step},
+        "rates_particle_steps_per_s": {
+            "gas": n / gas_step,
+            "dense": n / dense_step,
+            "relaxation": n / relax_step,
+        },
         "warnings": warnings,
     }
 
@@ -1096,8 +1113,8 @@ def plan_study(study, workers=None, recalibrate=False) -> dict:
     The packings of an auto series are estimated, not known: the study's own series driver
     decides them against a model of their outcomes (:func:`_driver_batches`), and each
     relaxes for the mean length measured at its distance from phi_c
-    (:data:`RELAXATION_WINDOWS`). Over the 29 measured trade studies the forecast steps
-    are 0.59-1.58x those the packings took (median 0.96; before, 1.4-4x and 22x for FIRE);
+    (:data:`RELAXATION_WINDOWS`). Over the 32 measured trade studies the forecast steps
+    are 0.60-1.64x those the packings took (median 0.98; before, 1.4-4x and 22x for FIRE);
     on the tiny study of the fixtures, not among them, 439 300 forecast against 437 641.
     The makespan schedules the batches of the series on the workers, the earliest series
     first, much as :func:`dem.study.runner.run_study` does (a batch is handed out whole
@@ -1189,7 +1206,8 @@ def format_plan(p: dict) -> str:
             f"  wall time        {_duration(p['forecast_wall_s'])} (range "
             f"{_duration(p['forecast_wall_s_min'])} to {_duration(p['forecast_wall_s_max'])})",
             f"  rates            {p['rates_particle_steps_per_s']['gas']:.3g} particle-steps/s "
-            f"in the gas, {p['rates_particle_steps_per_s']['dense']:.3g} dense",
+            f"in the gas, {p['rates_particle_steps_per_s']['dense']:.3g} dense, "
+            f"{p['rates_particle_steps_per_s']['relaxation']:.3g} relaxing",
             f"  calibration      {p['calibration_source']}",
         ]
     else:

@@ -328,6 +328,7 @@ def _fake_calibration():
     return {
         "gas_step": [0.0, 1e-6],
         "dense_step": [0.0, 1e-6],
+        "relax_step": [0.0, 1e-6],
         "sample": zero,
         "write": zero,
         "start": zero,
