@@ -308,7 +308,8 @@ def stage_steps(scene: Scene, radius, initial_box_length) -> dict:
         },
         "relaxation": {
             "near_phi_c": near_phi_c(law, scene.protocol.target_phi),
-            "expected_windows": windows,
+            # None: the whole budget (JSON has no infinity)
+            "expected_windows": None if math.isinf(windows) else windows,
             "steps_min": earliest,
             "steps_expected": expected,
             "steps_max": budget,
@@ -877,7 +878,7 @@ def plan_scene(
     phi_c = _typical_phi_c(law)
     if rx["near_phi_c"]:
         windows = rx["expected_windows"]
-        mean = "its whole budget" if math.isinf(windows) else f"{windows:g} windows"
+        mean = "its whole budget" if windows is None else f"{windows:g} windows"
         warnings.append(
             f"target_phi = {scene.protocol.target_phi:g} lies within {NEAR_PHI_C:g} of this "
             f"law's typical phi_c ~ {phi_c:g}: the relaxation slows down critically and may "

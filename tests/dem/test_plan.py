@@ -454,6 +454,18 @@ def test_knobs_outside_the_trade_tables_points_warn(tmp_path):
         assert len(shipped) >= 2
 
 
+def test_a_packing_at_phi_c_is_forecast_at_its_budget_in_strict_json(monkeypatch):
+    """Within 0.002 of the typical phi_c the forecast is the whole budget, with a warning;
+    the plan stays valid JSON (no Infinity)."""
+    monkeypatch.setattr(plan, "rates", lambda *a, **k: (_fake_calibration(), "fake"))
+    scene = parse_scene(scene_text("emulsion", target_phi=plan.TYPICAL_PHI_C["frictionless"]))
+    p = plan.plan_scene(scene)
+    rx = p["stages"]["relaxation"]
+    assert rx["steps_forecast"] == rx["steps_max"] and rx["expected_windows"] is None
+    assert any("whole budget" in w for w in p["warnings"])
+    json.dumps(p, allow_nan=False)
+
+
 def test_json_has_the_forecast_keys(monkeypatch, capsys):
     monkeypatch.setattr(plan, "rates", lambda *a, **k: (_fake_calibration(), "fake"))
     assert main(["plan", str(BUNDLED[1]), "--json"]) == 0
