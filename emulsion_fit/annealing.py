@@ -76,10 +76,50 @@ def _occ(dz, dy, dx, R, s2z, s2y, s2x):
 
 @numba.njit(cache=True)
 def _bbox(cz, cy, cx, reach, vox, shape, lo, hi):
+    """Voxel index range [lo, hi) per axis of the voxels whose centres lie within ``reach[a]``
+    (um) of (cz, cy, cx) along each axis a."""
     c = (cz, cy, cx)
     for a in range(3):
-        lo[a] = max(0, int(math.floor((c[a] - reach) / vox[a] - 0.5)))
-        hi[a] = min(shape[a], int(math.ceil((c[a] + reach) / vox[a] + 0.5)) + 1)
+        lo[a] = max(0, int(math.floor((c[a] - reach[a]) / vox[a] - 0.5)))
+        hi[a] = min(shape[a], int(math.ceil((c[a] + reach[a]) / vox[a] + 0.5)) + 1)
+
+
+#: directions sampled per quarter circle by :func:`_support`
+_SUPPORT_SAMPLES = 256
+
+
+@numba.njit(cache=True)
+def _support(R, s2, pad):
+    """Half-widths (um) per axis of the region where :func:`_occ` of a droplet of radius R
+    can be non-zero, plus ``pad``.
+
+    occ = 0 where r > R + CUT s(n), s(n)^2 = n.Sigma.n + t4 / 2R^2 <= n.Sigma.n + tr(Sigma^2)
+    / 2R^2. Along axis a the region reaches max_n (R + CUT s(n)) |n_a|, the maximum taken
+    with the rest of n on the widest other axis; it is found on a grid of directions, plus
+    the grid's largest possible miss (slope times half a step). With a PSF elongated along
+    z this box holds about half the voxels of the cube R + CUT sigma_max, all of them zero
+    outside it, so the results are the cube's to the bit.
+    """
+    c = (s2[0] * s2[0] + s2[1] * s2[1] + s2[2] * s2[2]) / (2.0 * R * R)
+    out = np.empty(3)
+    step = 0.5 * math.pi / _SUPPORT_SAMPLES
+    for a in range(3):
+        sa2 = s2[a]
+        sb2 = 0.0
+        for b in range(3):
+            if b != a and s2[b] > sb2:
+                sb2 = s2[b]
+        best = 0.0
+        for k in range(_SUPPORT_SAMPLES + 1):
+            t = k * step
+            ct = math.cos(t)
+            st = math.sin(t)
+            best = max(best, (R + CUT * math.sqrt(sa2 * ct * ct + sb2 * st * st + c)) * ct)
+        # |d/dt (A(t) cos t)| <= A_max + |A'| <= R + CUT (s_max + |sb2 - sa2| / (2 s_min))
+        s_lo = math.sqrt(min(sa2, sb2) + c)
+        slope = R + CUT * (math.sqrt(max(sa2, sb2) + c) + abs(sb2 - sa2) / (2.0 * s_lo))
+        out[a] = best + 0.5 * step * slope + pad
+    return out
 
 
 @numba.njit(parallel=True, cache=True)
@@ -90,18 +130,9 @@ def _add_spheres(S, params, s2, vox, sign):
     n = params.shape[0]
     lo = np.empty((n, 3), np.int64)
     hi = np.empty((n, 3), np.int64)
-    smax = math.sqrt(max(s2[0], max(s2[1], s2[2])))
     for i in range(n):
-        _bbox(
-            params[i, 0],
-            params[i, 1],
-            params[i, 2],
-            params[i, 3] + CUT * smax,
-            vox,
-            shape,
-            lo[i],
-            hi[i],
-        )
+        reach = _support(params[i, 3], s2, 0.0)
+        _bbox(params[i, 0], params[i, 1], params[i, 2], reach, vox, shape, lo[i], hi[i])
     for iz in numba.prange(shape[0]):
         for i in range(n):
             if iz < lo[i, 0] or iz >= hi[i, 0]:
@@ -132,20 +163,8 @@ def _cost(S, image, weight, bg, contrast):
 
 
 @numba.njit(cache=True)
-def _move_delta(S, image, weight, old, new, s2, vox, bg, contrast, scratch, lo, hi):
-    """Change of sum w (I - model)^2 if droplet parameters go old -> new; scratch keeps dOcc."""
-    shape = S.shape
-    smax = math.sqrt(max(s2[0], max(s2[1], s2[2])))
-    lo2 = np.empty(3, np.int64)
-    hi2 = np.empty(3, np.int64)
-    _bbox(old[0], old[1], old[2], old[3] + CUT * smax, vox, shape, lo, hi)
-    _bbox(new[0], new[1], new[2], new[3] + CUT * smax, vox, shape, lo2, hi2)
-    for a in range(3):
-        lo[a] = min(lo[a], lo2[a])
-        hi[a] = max(hi[a], hi2[a])
-    if (hi[0] - lo[0]) * (hi[1] - lo[1]) * (hi[2] - lo[2]) > scratch.shape[0]:
-        return 1e300  # a move larger than the scratch buffer: rejected
-    delta = 0.0
+def _box_occupancy(p, s2, vox, lo, hi, out):
+    """occ of droplet p = (z, y, x, R) at the voxels of the box [lo, hi), C order, into out."""
     k = 0
     for iz in range(lo[0], hi[0]):
         zc = (iz + 0.5) * vox[0]
@@ -153,8 +172,62 @@ def _move_delta(S, image, weight, old, new, s2, vox, bg, contrast, scratch, lo, 
             yc = (iy + 0.5) * vox[1]
             for ix in range(lo[2], hi[2]):
                 xc = (ix + 0.5) * vox[2]
-                o_old = _occ(zc - old[0], yc - old[1], xc - old[2], old[3], s2[0], s2[1], s2[2])
-                o_new = _occ(zc - new[0], yc - new[1], xc - new[2], new[3], s2[0], s2[1], s2[2])
+                out[k] = _occ(zc - p[0], yc - p[1], xc - p[2], p[3], s2[0], s2[1], s2[2])
+                k += 1
+
+
+@numba.njit(parallel=True, cache=True)
+def _own_occupancies(params, s2, vox, shape, own, own_lo, own_hi):
+    """Each droplet's occupancy over its support box (:func:`_support`), kept between moves
+    so that a move evaluates only the droplet's new occupancy."""
+    for i in numba.prange(params.shape[0]):
+        p = params[i]
+        _bbox(p[0], p[1], p[2], _support(p[3], s2, 0.0), vox, shape, own_lo[i], own_hi[i])
+        _box_occupancy(p, s2, vox, own_lo[i], own_hi[i], own[i])
+
+
+@numba.njit(cache=True)
+def _move_delta(
+    S, image, weight, new, s2, vox, bg, contrast, own, old_lo, old_hi, scratch, fresh, lo, hi,
+    new_lo, new_hi
+):
+    """Change of sum w (I - model)^2 if a droplet whose occupancy over the box [old_lo, old_hi)
+    is ``own`` moves to ``new``; ``scratch`` gets dOcc over the union box [lo, hi), ``fresh``
+    the new occupancy over the new support box [new_lo, new_hi)."""
+    shape = S.shape
+    _bbox(new[0], new[1], new[2], _support(new[3], s2, 0.0), vox, shape, new_lo, new_hi)
+    for a in range(3):
+        lo[a] = min(old_lo[a], new_lo[a])
+        hi[a] = max(old_hi[a], new_hi[a])
+    if (hi[0] - lo[0]) * (hi[1] - lo[1]) * (hi[2] - lo[2]) > scratch.shape[0] or (
+        new_hi[0] - new_lo[0]
+    ) * (new_hi[1] - new_lo[1]) * (new_hi[2] - new_lo[2]) > fresh.shape[0]:
+        return 1e300  # a move larger than the buffers: rejected
+    old_y = old_hi[1] - old_lo[1]
+    old_x = old_hi[2] - old_lo[2]
+    delta = 0.0
+    k = 0
+    k_new = 0
+    for iz in range(lo[0], hi[0]):
+        zc = (iz + 0.5) * vox[0]
+        z_old = old_lo[0] <= iz < old_hi[0]
+        z_new = new_lo[0] <= iz < new_hi[0]
+        for iy in range(lo[1], hi[1]):
+            yc = (iy + 0.5) * vox[1]
+            zy_old = z_old and old_lo[1] <= iy < old_hi[1]
+            zy_new = z_new and new_lo[1] <= iy < new_hi[1]
+            row = ((iz - old_lo[0]) * old_y + iy - old_lo[1]) * old_x - old_lo[2]
+            for ix in range(lo[2], hi[2]):
+                # outside its support box a droplet's occupancy is exactly 0
+                o_old = 0.0
+                if zy_old and old_lo[2] <= ix < old_hi[2]:
+                    o_old = own[row + ix]
+                o_new = 0.0
+                if zy_new and new_lo[2] <= ix < new_hi[2]:
+                    xc = (ix + 0.5) * vox[2]
+                    o_new = _occ(zc - new[0], yc - new[1], xc - new[2], new[3], s2[0], s2[1], s2[2])
+                    fresh[k_new] = o_new
+                    k_new += 1
                 d = o_new - o_old
                 scratch[k] = d
                 k += 1
@@ -210,6 +283,9 @@ def _sweep(
     r_min,
     r_max,
     delta,
+    own,
+    own_lo,
+    own_hi,
 ):
     """One Monte Carlo sweep: for each droplet a centre move and a radius move.
 
@@ -218,14 +294,19 @@ def _sweep(
     move in parallel and the sweep equals a sequential one in that order, whatever the number
     of threads. ``normals`` (n, 4) and ``uniforms`` (n, 2) are the move's random numbers;
     ``delta[i]`` gets the change of sum w (I - model)^2 from droplet i's accepted moves.
+    ``own[i]`` holds droplet i's occupancy over its support box [own_lo[i], own_hi[i])
+    (:func:`_own_occupancies`) and is kept up to date.
     """
     for c in range(colour_start.size - 1):
         for t in numba.prange(colour_start[c], colour_start[c + 1]):
             i = members[t]
             lo = np.empty(3, np.int64)
             hi = np.empty(3, np.int64)
+            new_lo = np.empty(3, np.int64)
+            new_hi = np.empty(3, np.int64)
             new = np.empty(4)
             scratch = np.empty(box_cells, np.float64)
+            fresh = np.empty(own.shape[1], np.float64)
             for kind in range(2):
                 for a in range(4):
                     new[a] = params[i, a]
@@ -243,11 +324,32 @@ def _sweep(
                     steps[i, kind] *= 0.9
                     continue
                 d = _move_delta(
-                    S, image, weight, params[i], new, s2, vox, bg, contrast, scratch, lo, hi
+                    S,
+                    image,
+                    weight,
+                    new,
+                    s2,
+                    vox,
+                    bg,
+                    contrast,
+                    own[i],
+                    own_lo[i],
+                    own_hi[i],
+                    scratch,
+                    fresh,
+                    lo,
+                    hi,
+                    new_lo,
+                    new_hi,
                 )
                 x = d * inv_2var / temperature
                 if x <= 0.0 or uniforms[i, kind] < math.exp(-x):
                     _apply(S, scratch, lo, hi)
+                    n_new = (new_hi[0] - new_lo[0]) * (new_hi[1] - new_lo[1]) * (new_hi[2] - new_lo[2])
+                    own[i, :n_new] = fresh[:n_new]
+                    for a in range(3):
+                        own_lo[i, a] = new_lo[a]
+                        own_hi[i, a] = new_hi[a]
                     for a in range(4):
                         params[i, a] = new[a]
                     delta[i] += d
@@ -474,6 +576,8 @@ def anneal(
 
         iterator = tqdm(iterator, desc="annealing", unit="sweep", leave=False)
     cost = history[0]
+    shape = np.asarray(stack.shape)
+    own, own_lo, own_hi = None, np.empty((n, 3), np.int64), np.empty((n, 3), np.int64)
     for k in iterator:
         n_acc = np.zeros((n, 2), np.int64)
         n_try = np.zeros((n, 2), np.int64)
@@ -484,6 +588,14 @@ def anneal(
         # voxels in the bounding box of one move (old and new droplet), for the scratch buffer
         box = np.ceil(2 * (params[:, 3].max() + CUT * smax + MAX_MOVE_UM) / vox + 4)
         box_cells = int(np.prod(np.minimum(box, np.asarray(stack.shape))))
+        # and in a droplet's support box after this sweep's radius move (at most MAX_MOVE_UM)
+        support = max(
+            int(np.prod(np.minimum(np.ceil(2 * _support(R + MAX_MOVE_UM, s2, 0.0) / vox + 4), shape)))
+            for R in params[:, 3]
+        )
+        if own is None or support > own.shape[1]:
+            own = np.empty((n, support))
+            _own_occupancies(params, s2, vox, shape, own, own_lo, own_hi)
         delta = np.zeros(n)
         _sweep(
             S,
@@ -507,6 +619,9 @@ def anneal(
             float(r_min_um),
             float(r_max_um),
             delta,
+            own,
+            own_lo,
+            own_hi,
         )
         cost += delta.sum() * inv_2var
         if k % 10 == 9 or k == n_sweeps - 1:
@@ -574,14 +689,13 @@ def _normal_equations(S, resid, weight, params, s2, vox, contrast, JTJ, JTr):
     """Per droplet: J^T W J and J^T W r, J = d model / d(z, y, x, R) of the clipped-sum model.
     Droplets in parallel (each writes only its own rows)."""
     shape = S.shape
-    smax = math.sqrt(max(s2[0], max(s2[1], s2[2])))
     h = 1e-3
     for i in numba.prange(params.shape[0]):
         lo = np.empty(3, np.int64)
         hi = np.empty(3, np.int64)
         g = np.empty(4)
         cz, cy, cx, R = params[i, 0], params[i, 1], params[i, 2], params[i, 3]
-        _bbox(cz, cy, cx, R + CUT * smax + h, vox, shape, lo, hi)
+        _bbox(cz, cy, cx, _support(R, s2, h), vox, shape, lo, hi)
         for iz in range(lo[0], hi[0]):
             dz = (iz + 0.5) * vox[0] - cz
             for iy in range(lo[1], hi[1]):

@@ -154,7 +154,7 @@ def _classify(n_edge, n_inside, owner, params, s2, width, vox):
     smax = math.sqrt(max(s2[0], max(s2[1], s2[2])))
     for i in range(params.shape[0]):
         cz, cy, cx, R = params[i, 0], params[i, 1], params[i, 2], params[i, 3]
-        _bbox(cz, cy, cx, R + width * smax, vox, dims, lo, hi)
+        _bbox(cz, cy, cx, np.full(3, R + width * smax), vox, dims, lo, hi)
         for iz in range(lo[0], hi[0]):
             dz = (iz + 0.5) * vox[0] - cz
             for iy in range(lo[1], hi[1]):
@@ -175,14 +175,15 @@ def _classify(n_edge, n_inside, owner, params, s2, width, vox):
                         owner[iz, iy, ix] = i
 
 
-@numba.njit(cache=True)
+@numba.njit(parallel=True, cache=True)
 def _edge_model(flat, owner, other, params, s2, vox, bg, contrast, ny, nx, out, jac):
     """Model bg + contrast min(1, occ_owner + other) at the selected voxels (``other``: the
     blurred tails of every other droplet there, held fixed), and (if jac has rows) its
-    derivatives with respect to the owner's (z, y, x, R) and (ln s_z, ln s_xy, bg, contrast)."""
+    derivatives with respect to the owner's (z, y, x, R) and (ln s_z, ln s_xy, bg, contrast).
+    Voxels in parallel."""
     h = 1e-4
     want = jac.shape[0] > 0
-    for k in range(flat.shape[0]):
+    for k in numba.prange(flat.shape[0]):
         f = flat[k]
         i = owner[k]
         dz = (f // (ny * nx) + 0.5) * vox[0] - params[i, 0]
@@ -211,6 +212,21 @@ def _edge_model(flat, owner, other, params, s2, vox, bg, contrast, ny, nx, out, 
         jac[k, 5] = contrast * (_occ(dz, dy, dx, R, s2[0], s2[1] + e, s2[2] + e) - o) / e
         jac[k, 6] = 1.0
         jac[k, 7] = m
+
+
+@numba.njit(cache=True)
+def _droplet_blocks(owner, jac, r, D, B, gd):
+    """The droplet blocks of the arrowhead normal matrix, summed voxel by voxel in order:
+    D[i] += J_d^T J_d, B[i] += J_d^T J_g and gd[i] += J_d^T r over droplet i's voxels
+    (J_d the voxel's four droplet columns of ``jac``, J_g its four global ones)."""
+    for k in range(owner.shape[0]):
+        i = owner[k]
+        for a in range(4):
+            ja = jac[k, a]
+            for b in range(4):
+                D[i, a, b] += ja * jac[k, b]
+                B[i, a, b] += ja * jac[k, 4 + b]
+            gd[i, a] += ja * r[k]
 
 
 def edge_voxels(stack, centres_um, radii_um, weight, sigma_um, width=2.5):
@@ -491,13 +507,11 @@ def _levenberg_marquardt(stack, flat, local, other, nd, x, y, w, max_iterations=
         return (y - out) * w
 
     def normal_equations(r):
-        Jd, Jg = J[:, :4], J[:, 4:]
+        Jg = J[:, 4:]
         D = np.zeros((nd, 4, 4))
         B = np.zeros((nd, 4, 4))
-        np.add.at(D, local, Jd[:, :, None] * Jd[:, None, :])
-        np.add.at(B, local, Jd[:, :, None] * Jg[:, None, :])
         gd = np.zeros((nd, 4))
-        np.add.at(gd, local, Jd * r[:, None])
+        _droplet_blocks(local, J, r, D, B, gd)
         return D, B, Jg.T @ Jg, gd, Jg.T @ r
 
     def solve(D, B, G, gd, gg, lam):

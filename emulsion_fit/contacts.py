@@ -69,7 +69,7 @@ class Contacts:
         return self.area_mea_um2 / np.maximum(self.area_sigma_um2, 1e-300)
 
 
-@numba.njit(cache=True)
+@numba.njit(parallel=True, cache=True)
 def _integrate_cylinders(
     excess,
     image,
@@ -84,9 +84,11 @@ def _integrate_cylinders(
     n_saturated,
     n_outside,
 ):
+    """Per cylinder: sum of ``excess`` over the masked voxels inside it, their count, and the
+    saturated and out-of-image voxels. Cylinders in parallel (each writes its own entries)."""
     nz, ny, nx = excess.shape
     dims = (nz, ny, nx)
-    for i in range(points.shape[0]):
+    for i in numba.prange(points.shape[0]):
         reach = rho_max[i] + half_width[i]
         lo = np.empty(3, np.int64)
         hi = np.empty(3, np.int64)
@@ -132,13 +134,14 @@ def _integrate_cylinders(
         n_outside[i] = out
 
 
-@numba.njit(cache=True)
+@numba.njit(parallel=True, cache=True)
 def _match_cylinders(
     resid, template, image, points, normals, rho_max, half_width, vox, sum_rt, sum_tt
 ):
-    """Per cylinder: sum of resid * template and template^2 (matched filter)."""
+    """Per cylinder: sum of resid * template and template^2 (matched filter). Cylinders in
+    parallel."""
     nz, ny, nx = resid.shape
-    for i in range(points.shape[0]):
+    for i in numba.prange(points.shape[0]):
         reach = rho_max[i] + half_width[i]
         lo = np.empty(3, np.int64)
         hi = np.empty(3, np.int64)

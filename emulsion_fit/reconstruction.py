@@ -103,11 +103,13 @@ def _union_occupancy(occ, owner, centres, radii, origin, h):
 
 
 @numba.njit(parallel=True, cache=True)
-def _facet_weights(fw, points, normals, facet_radii, thickness, origin, h, sums):
+def _facet_weights(fw, points, normals, facet_radii, thickness, origin, h, sums, shape=None):
     """Partial-volume weight of thin discs (centre p, unit normal n, radius r_f, thickness t);
     sums[i] gets the summed weight of disc i. Parallel over z planes, discs in index order
-    within each (the result does not depend on the number of threads)."""
-    nz, ny, nx = fw.shape
+    within each (the result does not depend on the number of threads). An empty ``fw``
+    (shape (0, 0, 0)) computes the sums alone, on a grid of ``shape``."""
+    nz, ny, nx = fw.shape if shape is None else shape
+    write = fw.shape[0] > 0
     half_t = thickness / 2
     reach = facet_radii + half_t + 2 * (h[0] + h[1] + h[2])
     lo, hi = _cell_ranges(points, reach, np.zeros(3), origin, h, (nz, ny, nx))
@@ -140,7 +142,7 @@ def _facet_weights(fw, points, normals, facet_radii, thickness, origin, h, sums)
                     w_radial = min(1.0, max(0.0, 0.5 - (rho - rf) / wr))
                     w = w_normal * w_radial
                     plane_sums[iz, i] += w
-                    if w > fw[iz, iy, ix]:
+                    if write and w > fw[iz, iy, ix]:
                         fw[iz, iy, ix] = w
     for iz in range(nz):
         for i in range(facet_radii.shape[0]):
@@ -211,8 +213,8 @@ def facet_weight(
         # the partial-volume ramp at the rim of a small disc overestimates its volume by ~1 %:
         # rescale each radius once so that the rendered volume is pi r^2 t
         sums = np.zeros(len(r))
-        probe = np.zeros(shape, np.float32)
-        _facet_weights(probe, p, n, r, float(thickness_um), origin, h, sums)
+        empty = np.zeros((0, 0, 0), np.float32)
+        _facet_weights(empty, p, n, r, float(thickness_um), origin, h, sums, tuple(shape))
         rendered = sums * np.prod(h)
         # only discs entirely inside the grid: a disc cut by the grid edge renders less
         reach = r + thickness_um / 2 + 2 * h.sum()
@@ -220,7 +222,6 @@ def facet_weight(
         whole = np.all((p - reach[:, None] > origin) & (p + reach[:, None] < top), axis=1)
         ok = whole & (rendered > 0) & (target > 0)
         r[ok] *= np.clip(np.sqrt(target[ok] / rendered[ok]), 0.9, 1.1)
-        del probe
         _facet_weights(fw, p, n, r, float(thickness_um), origin, h, np.zeros(len(r)))
     return fw
 
@@ -260,9 +261,13 @@ def render_image_model(
         if shape[a] < 1:
             raise StackError(f"render: shape {shape} must be positive")
     h, pad_vox, fine_shape, origin = _fine_grid(shape, voxel_size_um, psf_sigma_um, supersample)
-    occ = sphere_occupancy(centres_um, radii_um, fine_shape, voxel_size_um, supersample, origin)
-    obj = (background_grey + (droplet_grey - background_grey) * occ).astype(np.float32)
-    del occ
+    # the fine grid is ~8x the stack: build the object in place, in float32 throughout
+    if np.size(radii_um):
+        obj = sphere_occupancy(centres_um, radii_um, fine_shape, voxel_size_um, supersample, origin)
+        obj *= np.float32(droplet_grey - background_grey)
+        obj += np.float32(background_grey)
+    else:
+        obj = np.full(fine_shape, background_grey, np.float32)
     if facets is not None and len(facets["radii_um"]):
         fw = facet_weight(
             facets["points_um"],
@@ -274,7 +279,8 @@ def render_image_model(
             supersample,
             origin,
         )
-        obj += (facet_grey - droplet_grey) * fw
+        fw *= np.float32(facet_grey - droplet_grey)
+        obj += fw
         del fw
     obj = _blur_and_bin(obj, np.asarray(psf_sigma_um, float) / h, int(supersample))
     pz, py, px = pad_vox
