@@ -30,8 +30,10 @@ Confidence intervals are percentile intervals of a bootstrap over contacts.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
+import numba
 import numpy as np
 
 from . import StackError
@@ -39,49 +41,136 @@ from . import StackError
 METHODS = ("effective_variance", "moment", "deming", "ols")
 
 
-def _effective_variance_fit(A_m, A_c, sA, sAc, start=None, n_iter=6):
-    """(b, ln a, s) of the effective-variance fit (see module notes)."""
-    from scipy.optimize import least_squares
+#: bounds of (b, ln a) in the effective-variance fit: an estimate on them is no fit
+_BOUNDS_LO = np.array([0.2, -10.0])
+_BOUNDS_HI = np.array([5.0, 10.0])
 
-    if start is None:
-        ok = A_m > 0
-        x, y = np.log(A_m[ok]), np.log(A_c[ok])
-        b0 = np.mean((y - y.mean()) ** 2) / max(np.mean((x - x.mean()) * (y - y.mean())), 1e-9)
-        b0 = float(np.clip(b0, 0.3, 2.0))
-        # inside the solver's bounds: a start outside them is an error, not a bad fit
-        start = (b0, float(np.clip(np.mean(y) - b0 * np.mean(x), -9.9, 9.9)))
-    b, la = start
+
+@numba.njit(cache=True)
+def _frozen_variance_cost(A_m, ln_A_c, sq, b, la):
+    c = 0.0
+    for i in range(A_m.shape[0]):
+        r = (A_m[i] - math.exp((ln_A_c[i] - la) / b)) / sq[i]
+        c += r * r
+    return c
+
+
+@numba.njit(cache=True)
+def _frozen_variance_solve(A_m, ln_A_c, sq, x, lo, hi):
+    """(b, ln a) minimising sum ((A_m - mu) / sq)^2, mu = exp((ln A_c - ln a) / b), with sq
+    held fixed, inside the box [lo, hi]: projected Gauss-Newton with step halving, a
+    parameter on its bound and pushed outwards held there. ``x`` is the start, overwritten."""
+    cost = _frozen_variance_cost(A_m, ln_A_c, sq, x[0], x[1])
+    for _it in range(200):
+        b, la = x[0], x[1]
+        h00 = h01 = h11 = g0 = g1 = 0.0
+        for i in range(A_m.shape[0]):
+            u = (ln_A_c[i] - la) / b
+            mu = math.exp(u)
+            r = (A_m[i] - mu) / sq[i]
+            # d r / d b = mu u / (b sq), d r / d ln a = mu / (b sq)
+            j1 = mu / (b * sq[i])
+            j0 = j1 * u
+            h00 += j0 * j0
+            h01 += j0 * j1
+            h11 += j1 * j1
+            g0 += j0 * r
+            g1 += j1 * r
+        free0 = not ((b <= lo[0] and g0 > 0) or (b >= hi[0] and g0 < 0))
+        free1 = not ((la <= lo[1] and g1 > 0) or (la >= hi[1] and g1 < 0))
+        d0 = d1 = 0.0
+        if free0 and free1:
+            det = h00 * h11 - h01 * h01
+            if det <= 1e-300:
+                break
+            d0 = -(h11 * g0 - h01 * g1) / det
+            d1 = -(h00 * g1 - h01 * g0) / det
+        elif free0 and h00 > 0:
+            d0 = -g0 / h00
+        elif free1 and h11 > 0:
+            d1 = -g1 / h11
+        else:
+            break
+        t = 1.0
+        moved = False
+        for _half in range(40):
+            nb = min(max(b + t * d0, lo[0]), hi[0])
+            nl = min(max(la + t * d1, lo[1]), hi[1])
+            c_new = _frozen_variance_cost(A_m, ln_A_c, sq, nb, nl)
+            if c_new <= cost:
+                moved = True
+                break
+            t *= 0.5
+        if not moved:
+            break
+        step = max(abs(nb - b), abs(nl - la))
+        x[0], x[1], cost = nb, nl, c_new
+        if step < 1e-12:
+            break
+
+
+@numba.njit(cache=True)
+def _effective_variance_core(A_m, A_c, sA, sAc, b, la, n_iter, lo, hi):
+    ln_A_c = np.log(A_c)
+    n = A_m.shape[0]
+    sq = np.empty(n)
+    v = np.empty(n)
+    x = np.array([b, la])
     s2 = 0.05
     for _ in range(n_iter):
         # iteratively reweighted: the variances are frozen at the previous estimate during each
         # solve (quasi-likelihood); letting v depend on the parameters inside the solve biases
         # mu upwards (larger mu, larger v, smaller chi^2), i.e. a low by ~1 %
-        mu0 = np.exp((np.log(A_c) - la) / b)
-        v0 = sA**2 + s2 * mu0**2 + (mu0 / (b * A_c)) ** 2 * sAc**2
-        sq = np.sqrt(v0)
-
-        def resid(p, sq=sq):
-            bb, ll = p
-            mu = np.exp((np.log(A_c) - ll) / bb)
-            return (A_m - mu) / sq
-
+        for i in range(n):
+            mu0 = math.exp((ln_A_c[i] - x[1]) / x[0])
+            t = mu0 / (x[0] * A_c[i])
+            sq[i] = math.sqrt(sA[i] ** 2 + s2 * mu0 * mu0 + t * t * sAc[i] ** 2)
         # a start outside the bounds (degenerate data: facets below the noise) is moved in
-        lower, upper = np.array([0.2, -10.0]), np.array([5.0, 10.0])
-        start = np.clip([b, la], lower + 1e-9, upper - 1e-9)
-        sol = least_squares(resid, start, bounds=(lower, upper), x_scale=[0.1, 0.1])
-        b, la = sol.x
-        mu = np.exp((np.log(A_c) - la) / b)
+        for a in range(2):
+            x[a] = min(max(x[a], lo[a] + 1e-9), hi[a] - 1e-9)
+        _frozen_variance_solve(A_m, ln_A_c, sq, x, lo, hi)
         # moment condition for the scatter: sum r^2 / v = N - 2, solved by bisection in s^2
-        lo, hi = 0.0, 4.0
+        s_lo, s_hi = 0.0, 4.0
         for _k in range(40):
-            mid = 0.5 * (lo + hi)
-            v = sA**2 + mid * mu**2 + (mu / (b * A_c)) ** 2 * sAc**2
-            if np.sum((A_m - mu) ** 2 / v) > len(A_m) - 2:
-                lo = mid
+            mid = 0.5 * (s_lo + s_hi)
+            chi2 = 0.0
+            for i in range(n):
+                mu = math.exp((ln_A_c[i] - x[1]) / x[0])
+                t = mu / (x[0] * A_c[i])
+                chi2 += (A_m[i] - mu) ** 2 / (sA[i] ** 2 + mid * mu * mu + t * t * sAc[i] ** 2)
+            if chi2 > n - 2:
+                s_lo = mid
             else:
-                hi = mid
-        s2 = 0.5 * (lo + hi)
-    return float(b), float(la), float(np.sqrt(s2))
+                s_hi = mid
+        s2 = 0.5 * (s_lo + s_hi)
+    return x[0], x[1], math.sqrt(s2)
+
+
+@numba.njit(parallel=True, cache=True)
+def _effective_variance_bootstrap(A_m, A_c, sA, sAc, b, la, n_iter, lo, hi, idx, out):
+    """out[k] = (b, ln a of the median law) of the fit to the contacts idx[k], from (b, la).
+    Replicates in parallel."""
+    for k in numba.prange(idx.shape[0]):
+        j = idx[k]
+        bb, cc, ss = _effective_variance_core(
+            A_m[j], A_c[j], sA[j], sAc[j], b, la, n_iter, lo, hi
+        )
+        out[k, 0] = bb
+        out[k, 1] = cc + bb * ss * ss / 2
+
+
+def _effective_variance_fit(A_m, A_c, sA, sAc, start=None, n_iter=6):
+    """(b, ln a, s) of the effective-variance fit (see module notes)."""
+    if start is None:
+        ok = A_m > 0
+        x, y = np.log(A_m[ok]), np.log(A_c[ok])
+        b0 = np.mean((y - y.mean()) ** 2) / max(np.mean((x - x.mean()) * (y - y.mean())), 1e-9)
+        b0 = float(np.clip(b0, 0.3, 2.0))
+        start = (b0, float(np.clip(np.mean(y) - b0 * np.mean(x), -9.9, 9.9)))
+    b, la, s = _effective_variance_core(
+        A_m, A_c, sA, sAc, float(start[0]), float(start[1]), n_iter, _BOUNDS_LO, _BOUNDS_HI
+    )
+    return float(b), float(la), float(s)
 
 
 def _slope(x, y, method, sx2, lam):
@@ -220,12 +309,11 @@ def fit_power_law(
         # ln a_median = ln a_mean + b s^2 / 2
         b, c0, scatter = _effective_variance_fit(A_m, A_c, sA, sAc)
         c0 += b * scatter**2 / 2
-        for k in range(n_bootstrap):
-            idx = rng.integers(0, n, n)
-            bb, cc, ss = _effective_variance_fit(
-                A_m[idx], A_c[idx], sA[idx], sAc[idx], start=(b, c0), n_iter=2
-            )
-            boots[k] = bb, cc + bb * ss**2 / 2
+        # the replicates' draws in one call: the same stream as one draw per replicate
+        idx = rng.integers(0, n, (n_bootstrap, n))
+        _effective_variance_bootstrap(
+            A_m, A_c, sA, sAc, b, c0, 2, _BOUNDS_LO, _BOUNDS_HI, idx, boots
+        )
         ok_log = A_m > 0
         x, y = np.log(A_m[ok_log]), np.log(A_c[ok_log])
     else:

@@ -88,3 +88,29 @@ def test_a_start_outside_the_exponent_bounds_gives_a_fit_at_the_bound_not_an_err
     noisy = A**8 * np.exp(np.random.default_rng(0).normal(0, 0.05, A.size))
     f = fit_power_law(A, noisy, np.full(A.size, 0.01), n_bootstrap=20)
     assert f.area_exponent == pytest.approx(5.0) and f.at_bound
+
+
+def test_frozen_variance_solve_matches_scipy_least_squares():
+    # the compiled Gauss-Newton of each reweighting step against scipy's trust-region solver
+    # on the same frozen variances: the same minimum, inside the bounds and on them
+    from scipy.optimize import least_squares
+
+    from emulsion_fit.fit import _BOUNDS_HI, _BOUNDS_LO, _frozen_variance_solve
+
+    rng = np.random.default_rng(11)
+    for true_b, lo_b in ((0.85, 0.2), (0.85, 0.95)):  # the second puts the minimum on a bound
+        lo = np.array([lo_b, _BOUNDS_LO[1]])
+        A_c = np.exp(rng.uniform(np.log(0.2), np.log(8.0), 300))
+        mu = (A_c / 2.2) ** (1 / true_b)
+        sq = 0.05 + 0.1 * mu
+        A_m = mu + rng.normal(0, 1, 300) * sq
+
+        def resid(p):
+            return (A_m - np.exp((np.log(A_c) - p[1]) / p[0])) / sq
+
+        ref = least_squares(resid, [1.0, 0.5], bounds=(lo, _BOUNDS_HI), xtol=1e-14, ftol=1e-14)
+        x = np.array([1.0, 0.5])
+        _frozen_variance_solve(A_m, np.log(A_c), sq, x, lo, _BOUNDS_HI)
+        np.testing.assert_allclose(x, ref.x, rtol=0, atol=1e-7)
+        if lo_b > 0.85:
+            assert x[0] == lo_b
