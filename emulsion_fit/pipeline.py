@@ -148,7 +148,7 @@ FILM_NOMINAL_THICKNESS_UM = 0.1
 FILM_MIN_NOMINAL = 0.05
 
 
-def _film_step(stack, centres, radii, contacts, image_model, contrast, noise):
+def _film_step(stack, centres, radii, contacts, image_model, contrast, noise, renders=None):
     """Darkness of a film on the faces outside the facets, in units of a nominal film
     (``FILM_NOMINAL_THICKNESS_UM`` of continuous phase), from the residual image.
 
@@ -165,7 +165,11 @@ def _film_step(stack, centres, radii, contacts, image_model, contrast, noise):
         centres[p[:, 0]], centres[p[:, 1]], radii[p[:, 0]], radii[p[:, 1]]
     )
     args = (stack.shape, stack.voxel_size_um, stack.psf_sigma_um, pts, nrm)
-    face = render_facets(*args, np.pi * rc**2, FILM_NOMINAL_THICKNESS_UM)
+    face = _rendered(
+        renders,
+        ("faces", p.tobytes()) + _droplets_key(stack, centres, radii),
+        lambda: render_facets(*args, np.pi * rc**2, FILM_NOMINAL_THICKNESS_UM),
+    )
     facet = render_facets(*args, np.clip(contacts.area_mea_um2, 0, None), FILM_NOMINAL_THICKNESS_UM)
     unit = (-contrast * np.clip(face - facet, 0, None)).astype(np.float32)
     resid = stack.image.astype(np.float32) - image_model
@@ -183,6 +187,29 @@ def _film_step(stack, centres, radii, contacts, image_model, contrast, noise):
     return med, se, unit
 
 
+def _droplets_key(stack, centres, radii):
+    """What a render of the droplets alone depends on, as a dictionary key."""
+    return (
+        tuple(stack.shape),
+        tuple(np.asarray(stack.voxel_size_um, float)),
+        tuple(np.asarray(stack.psf_sigma_um, float)),
+        np.asarray(centres, float).tobytes(),
+        np.asarray(radii, float).tobytes(),
+    )
+
+
+def _rendered(renders, key, build):
+    """``build()``, kept in the dictionary ``renders`` under ``key`` (None: not kept). A fit
+    measures the same droplets up to a dozen times; their renders are built once, read-only."""
+    if renders is None:
+        return build()
+    if key not in renders:
+        out = build()
+        out.flags.writeable = False
+        renders[key] = out
+    return renders[key]
+
+
 def _measure(
     stack,
     centres,
@@ -197,6 +224,7 @@ def _measure(
     matched_rounds=2,
     min_template_area_um2=0.05,
     film=None,
+    renders=None,
 ):
     """Facet areas against the exact sphere-union model (2x supersampled).
 
@@ -214,17 +242,18 @@ def _measure(
     from .contacts import facet_cylinder_mask
     from .synth import contact_geometry
 
-    occ = render_image_model(
-        stack.shape,
-        stack.voxel_size_um,
-        stack.psf_sigma_um,
-        centres,
-        radii,
-        0.0,
-        1.0,
-        supersample=2,
+    key = _droplets_key(stack, centres, radii)
+    occ = _rendered(
+        renders,
+        ("spheres",) + key,
+        lambda: render_image_model(
+            stack.shape, stack.voxel_size_um, stack.psf_sigma_um, centres, radii, 0.0, 1.0
+        ),
     )
-    w = weight.astype(bool) & ~facet_cylinder_mask(stack, centres, radii)
+    cylinders = _rendered(
+        renders, ("cylinders",) + key, lambda: facet_cylinder_mask(stack, centres, radii)
+    )
+    w = weight.astype(bool) & ~cylinders
     # droplets cut by the border are reconstructed worst: fit the levels away from it
     margin = np.floor(levels_margin_um / np.asarray(stack.voxel_size_um)).astype(int)
     if np.all(2 * margin < np.asarray(stack.shape) - 4):
@@ -325,7 +354,9 @@ def _measure(
         total = 0.0
         # each step is a projection with the facets held: a few alternations converge
         for _ in range(4):
-            step, se, unit = _film_step(stack, centres, radii, con, image_model, contrast, noise)
+            step, se, unit = _film_step(
+                stack, centres, radii, con, image_model, contrast, noise, renders
+            )
             if film.get("darkness") is None:
                 film.update(darkness=0.0, se=se)
             if not (step > 3 * se and total + step > FILM_MIN_NOMINAL):
@@ -587,6 +618,7 @@ def fit_stack(stack, progress=True, **options):
     facet_grey, thickness = _facet_start(opt)
     estimate_facets = opt["facet_grey"] is None
     measure = dict(
+        renders={},
         noise=levels.noise,
         facet_thickness_um=thickness,
         matched_rounds=2 if opt["area_estimator"] == "matched" else 0,
@@ -682,7 +714,6 @@ def fit_stack(stack, progress=True, **options):
     )
     sigma_xi = _sigma_xi(after, cov)
     sel_after = _select(after, opt, stable_pair)
-    times["contacts_after_s"] = time.perf_counter() - t
     counts = dict(
         droplets=int(n_drop),
         droplets_cut_by_border=int(drops.cut_by_border.sum()),

@@ -14,6 +14,8 @@ which the analytic annealing model represents as an extra Gaussian variance d^2/
 
 from __future__ import annotations
 
+import math
+
 import numba
 import numpy as np
 
@@ -103,28 +105,47 @@ def _union_occupancy(occ, owner, centres, radii, origin, h):
 
 
 @numba.njit(parallel=True, cache=True)
-def _facet_weights(fw, points, normals, facet_radii, thickness, origin, h, sums, shape=None):
-    """Partial-volume weight of thin discs (centre p, unit normal n, radius r_f, thickness t);
-    sums[i] gets the summed weight of disc i. Parallel over z planes, discs in index order
-    within each (the result does not depend on the number of threads). An empty ``fw``
-    (shape (0, 0, 0)) computes the sums alone, on a grid of ``shape``."""
-    nz, ny, nx = fw.shape if shape is None else shape
-    write = fw.shape[0] > 0
+def _facet_weights(obj, scale, points, normals, facet_radii, thickness, origin, h, sums, shape):
+    """Partial-volume weight w of thin discs (centre p, unit normal n, radius r_f, thickness
+    t), the largest where discs overlap: ``obj += scale * w`` (float32) on a grid of
+    ``shape``, and sums[i] the summed weight of disc i. An empty ``obj`` (shape (0, 0, 0))
+    computes the sums alone. Parallel over z planes, discs in index order within each (the
+    result does not depend on the number of threads)."""
+    nz, ny, nx = shape
+    write = obj.shape[0] > 0
+    s32 = np.float32(scale)
     half_t = thickness / 2
     reach = facet_radii + half_t + 2 * (h[0] + h[1] + h[2])
     lo, hi = _cell_ranges(points, reach, np.zeros(3), origin, h, (nz, ny, nx))
     plane_sums = np.zeros((nz, facet_radii.shape[0]))
     for iz in numba.prange(nz):
+        plane = np.zeros((ny, nx) if write else (0, 0), np.float32)
+        row_lo = np.full(ny, nx, np.int64)
+        row_hi = np.zeros(ny, np.int64)
         for i in range(facet_radii.shape[0]):
             rf = facet_radii[i]
             if rf <= 0 or iz < lo[i, 0] or iz >= hi[i, 0]:
                 continue
             n0, n1, n2 = normals[i, 0], normals[i, 1], normals[i, 2]
             wn = abs(n0) * h[0] + abs(n1) * h[1] + abs(n2) * h[2]
+            # a cell has weight only if its centre is within half_t + wn / 2 of the mid-plane
+            slab = half_t + wn / 2
             dz = origin[0] + (iz + 0.5) * h[0] - points[i, 0]
             for iy in range(lo[i, 1], hi[i, 1]):
                 dy = origin[1] + (iy + 0.5) * h[1] - points[i, 1]
-                for ix in range(lo[i, 2], hi[i, 2]):
+                s_row = dz * n0 + dy * n1
+                ix_lo, ix_hi = lo[i, 2], hi[i, 2]
+                if abs(n2) > 1e-9:
+                    # |s_row + dx n2| <= slab for dx in an interval: its cells, one cell wider
+                    e1 = (-slab - s_row) / n2
+                    e2 = (slab - s_row) / n2
+                    x0 = points[i, 2] + min(e1, e2) - origin[2]
+                    x1 = points[i, 2] + max(e1, e2) - origin[2]
+                    ix_lo = max(ix_lo, int(math.floor(x0 / h[2] - 0.5)) - 1)
+                    ix_hi = min(ix_hi, int(math.ceil(x1 / h[2] - 0.5)) + 2)
+                elif abs(s_row) >= slab:
+                    continue
+                for ix in range(ix_lo, ix_hi):
                     dx = origin[2] + (ix + 0.5) * h[2] - points[i, 2]
                     s = dz * n0 + dy * n1 + dx * n2
                     # overlap of the voxel's extent [s - wn/2, s + wn/2] along n with the slab
@@ -142,8 +163,14 @@ def _facet_weights(fw, points, normals, facet_radii, thickness, origin, h, sums,
                     w_radial = min(1.0, max(0.0, 0.5 - (rho - rf) / wr))
                     w = w_normal * w_radial
                     plane_sums[iz, i] += w
-                    if write and w > fw[iz, iy, ix]:
-                        fw[iz, iy, ix] = w
+                    if write and w > plane[iy, ix]:
+                        plane[iy, ix] = w
+                        row_lo[iy] = min(row_lo[iy], ix)
+                        row_hi[iy] = max(row_hi[iy], ix + 1)
+        if write:
+            for iy in range(ny):
+                for ix in range(row_lo[iy], row_hi[iy]):
+                    obj[iz, iy, ix] += s32 * plane[iy, ix]
     for iz in range(nz):
         for i in range(facet_radii.shape[0]):
             sums[i] += plane_sums[iz, i]
@@ -191,6 +218,43 @@ def sphere_occupancy(centres_um, radii_um, shape, voxel_size_um, supersample=1, 
     return occ
 
 
+def add_facets(
+    obj,
+    scale,
+    points_um,
+    normals,
+    facet_radii_um,
+    thickness_um,
+    voxel_size_um,
+    supersample=1,
+    origin_um=None,
+):
+    """``obj += scale * w`` (float32 grid), w in [0, 1] the partial-volume weight of thin discs
+    (the bright contact facets), the largest where discs overlap. Returns ``obj``."""
+    h = np.asarray(voxel_size_um, float) / int(supersample)
+    origin = np.zeros(3) if origin_um is None else np.asarray(origin_um, float)
+    shape = obj.shape
+    p = np.ascontiguousarray(points_um, float).reshape(-1, 3)
+    if p.shape[0]:
+        n = np.ascontiguousarray(normals, float).reshape(-1, 3)
+        r = np.ascontiguousarray(facet_radii_um, float).reshape(-1).copy()
+        target = np.pi * r**2 * thickness_um
+        # the partial-volume ramp at the rim of a small disc overestimates its volume by ~1 %:
+        # rescale each radius once so that the rendered volume is pi r^2 t
+        sums = np.zeros(len(r))
+        empty = np.zeros((0, 0, 0), np.float32)
+        _facet_weights(empty, 0.0, p, n, r, float(thickness_um), origin, h, sums, shape)
+        rendered = sums * np.prod(h)
+        # only discs entirely inside the grid: a disc cut by the grid edge renders less
+        reach = r + thickness_um / 2 + 2 * h.sum()
+        top = origin + np.asarray(shape) * h
+        whole = np.all((p - reach[:, None] > origin) & (p + reach[:, None] < top), axis=1)
+        ok = whole & (rendered > 0) & (target > 0)
+        r[ok] *= np.clip(np.sqrt(target[ok] / rendered[ok]), 0.9, 1.1)
+        _facet_weights(obj, scale, p, n, r, float(thickness_um), origin, h, np.zeros(len(r)), shape)
+    return obj
+
+
 def facet_weight(
     points_um,
     normals,
@@ -202,28 +266,17 @@ def facet_weight(
     origin_um=None,
 ):
     """Partial-volume weight in [0, 1] of thin discs (the bright contact facets)."""
-    h = np.asarray(voxel_size_um, float) / int(supersample)
-    origin = np.zeros(3) if origin_um is None else np.asarray(origin_um, float)
-    fw = np.zeros(shape, np.float32)
-    p = np.ascontiguousarray(points_um, float).reshape(-1, 3)
-    if p.shape[0]:
-        n = np.ascontiguousarray(normals, float).reshape(-1, 3)
-        r = np.ascontiguousarray(facet_radii_um, float).reshape(-1).copy()
-        target = np.pi * r**2 * thickness_um
-        # the partial-volume ramp at the rim of a small disc overestimates its volume by ~1 %:
-        # rescale each radius once so that the rendered volume is pi r^2 t
-        sums = np.zeros(len(r))
-        empty = np.zeros((0, 0, 0), np.float32)
-        _facet_weights(empty, p, n, r, float(thickness_um), origin, h, sums, tuple(shape))
-        rendered = sums * np.prod(h)
-        # only discs entirely inside the grid: a disc cut by the grid edge renders less
-        reach = r + thickness_um / 2 + 2 * h.sum()
-        top = origin + np.asarray(shape) * h
-        whole = np.all((p - reach[:, None] > origin) & (p + reach[:, None] < top), axis=1)
-        ok = whole & (rendered > 0) & (target > 0)
-        r[ok] *= np.clip(np.sqrt(target[ok] / rendered[ok]), 0.9, 1.1)
-        _facet_weights(fw, p, n, r, float(thickness_um), origin, h, np.zeros(len(r)))
-    return fw
+    return add_facets(
+        np.zeros(shape, np.float32),
+        1.0,
+        points_um,
+        normals,
+        facet_radii_um,
+        thickness_um,
+        voxel_size_um,
+        supersample,
+        origin_um,
+    )
 
 
 def render_image_model(
@@ -266,22 +319,22 @@ def render_image_model(
         obj = sphere_occupancy(centres_um, radii_um, fine_shape, voxel_size_um, supersample, origin)
         obj *= np.float32(droplet_grey - background_grey)
         obj += np.float32(background_grey)
+    elif background_grey == 0:
+        obj = np.zeros(fine_shape, np.float32)  # pages the facets do not touch stay unwritten
     else:
         obj = np.full(fine_shape, background_grey, np.float32)
     if facets is not None and len(facets["radii_um"]):
-        fw = facet_weight(
+        add_facets(
+            obj,
+            facet_grey - droplet_grey,
             facets["points_um"],
             facets["normals"],
             facets["radii_um"],
             facets["thickness_um"],
-            fine_shape,
             voxel_size_um,
             supersample,
             origin,
         )
-        fw *= np.float32(facet_grey - droplet_grey)
-        obj += fw
-        del fw
     obj = _blur_and_bin(obj, np.asarray(psf_sigma_um, float) / h, int(supersample))
     pz, py, px = pad_vox
     return np.ascontiguousarray(
