@@ -361,13 +361,13 @@ def _sweep(
 
 
 def _colour_droplets(params, reach_um, vox, rng):
-    """Greedy colouring: droplets whose boxes (centre +- (reach + 2 voxels) per axis, which hold
-    every voxel a move can touch) overlap get different colours. Returns (colour_start,
-    members), the colours in random order."""
+    """Greedy colouring: droplets whose boxes (centre +- (reach_um[i, a] + 2 voxels) along
+    each axis a, which hold every voxel a move can touch) overlap get different colours.
+    Returns (colour_start, members), the colours in random order."""
     from scipy.spatial import cKDTree
 
     n = len(params)
-    half = reach_um[:, None] + 2 * np.asarray(vox)[None, :]
+    half = np.asarray(reach_um, float).reshape(n, 3) + 2 * np.asarray(vox)[None, :]
     pairs = cKDTree(params[:, :3]).query_pairs(2 * half.max(), p=np.inf, output_type="ndarray")
     if len(pairs):
         gap = np.abs(params[pairs[:, 0], :3] - params[pairs[:, 1], :3])
@@ -568,7 +568,6 @@ def anneal(
     )
     steps = np.full((n, 2), float(step_um))
     acc = np.zeros((n_sweeps, 2))
-    smax = np.sqrt(s2.max())
     rng = np.random.default_rng(seed)
     iterator = range(n_sweeps)
     if progress and n_sweeps:
@@ -581,18 +580,14 @@ def anneal(
     for k in iterator:
         n_acc = np.zeros((n, 2), np.int64)
         n_try = np.zeros((n, 2), np.int64)
-        # a droplet's moves in one sweep stay within R + CUT sigma + 2 MAX_MOVE of its centre
-        colour_start, members = _colour_droplets(
-            params, params[:, 3] + CUT * smax + 2 * MAX_MOVE_UM, vox, rng
-        )
-        # voxels in the bounding box of one move (old and new droplet), for the scratch buffer
-        box = np.ceil(2 * (params[:, 3].max() + CUT * smax + MAX_MOVE_UM) / vox + 4)
-        box_cells = int(np.prod(np.minimum(box, np.asarray(stack.shape))))
-        # and in a droplet's support box after this sweep's radius move (at most MAX_MOVE_UM)
-        support = max(
-            int(np.prod(np.minimum(np.ceil(2 * _support(R + MAX_MOVE_UM, s2, 0.0) / vox + 4), shape)))
-            for R in params[:, 3]
-        )
+        # a droplet's support box after this sweep's radius move (at most MAX_MOVE_UM); its
+        # moves touch only voxels within that reach + MAX_MOVE_UM (the centre move) of its
+        # centre: the colouring's boxes and the scratch buffer's size
+        reach = np.array([_support(R + MAX_MOVE_UM, s2, 0.0) for R in params[:, 3]])
+        colour_start, members = _colour_droplets(params, reach + MAX_MOVE_UM, vox, rng)
+        support = int(np.prod(np.minimum(np.ceil(2 * reach / vox + 4), shape), axis=1).max())
+        box = np.ceil(2 * (reach + MAX_MOVE_UM) / vox + 4)
+        box_cells = int(np.prod(np.minimum(box, shape), axis=1).max())
         if own is None or support > own.shape[1]:
             own = np.empty((n, support))
             _own_occupancies(params, s2, vox, shape, own, own_lo, own_hi)
