@@ -242,6 +242,24 @@ def test_classifier_on_series_built_to_be_jammed_unjammed_and_drifting(
     assert verdict_of(status or "budget_exhausted") == verdict
 
 
+def _flat(tree):
+    """The floats of a JSON tree, in order."""
+    if isinstance(tree, dict):
+        return [v for k in sorted(tree) for v in _flat(tree[k])]
+    if isinstance(tree, list):
+        return [v for x in tree for v in _flat(x)]
+    return [tree] if isinstance(tree, float) else []
+
+
+def _skeleton(tree):
+    """A JSON tree with every float replaced by None."""
+    if isinstance(tree, dict):
+        return {k: _skeleton(v) for k, v in tree.items()}
+    if isinstance(tree, list):
+        return [_skeleton(x) for x in tree]
+    return None if isinstance(tree, float) else tree
+
+
 def test_analysis_of_a_stored_study_reproduces_its_stored_tables(tmp_path):
     """`dem analyze` is pure post-processing: on the run files of a stored study it gives
     the stored Table I and fits again (fixtures/studies/tiny_emulsion)."""
@@ -258,7 +276,10 @@ def test_analysis_of_a_stored_study_reproduces_its_stored_tables(tmp_path):
     pd.testing.assert_frame_equal(ours, expected)
     fits = json.loads((tmp_path / "fits.json").read_text())
     expected = json.loads((stored / "expected" / "fits.json").read_text())
-    assert fits == expected
+    # the fits' numbers to the optimiser's tolerance: their last digits move with the scipy
+    # release (1.17 changes them at 1e-8), everything else exactly
+    assert _flat(fits) == pytest.approx(_flat(expected), rel=1e-6, abs=1e-12)
+    assert _skeleton(fits) == _skeleton(expected)
     assert fits[0]["undecided"], "the fixture has undecided states: they must be listed"
     for u in fits[0]["undecided"]:
         assert f"{u['phi']:.6f}" in report.read_text()
