@@ -97,8 +97,8 @@ def _support(R, s2, pad):
     / 2R^2. Along axis a the region reaches max_n (R + CUT s(n)) |n_a|, the maximum taken
     with the rest of n on the widest other axis; it is found on a grid of directions, plus
     the grid's largest possible miss (slope times half a step). With a PSF elongated along
-    z this box holds about half the voxels of the cube R + CUT sigma_max, all of them zero
-    outside it, so the results are the cube's to the bit.
+    z this box holds about half the voxels of the cube R + CUT sigma_max; unlike that cube it
+    also holds the wide tails of a droplet shrunk towards r_min (the curvature term).
     """
     c = (s2[0] * s2[0] + s2[1] * s2[1] + s2[2] * s2[2]) / (2.0 * R * R)
     out = np.empty(3)
@@ -188,8 +188,23 @@ def _own_occupancies(params, s2, vox, shape, own, own_lo, own_hi):
 
 @numba.njit(cache=True)
 def _move_delta(
-    S, image, weight, new, s2, vox, bg, contrast, own, old_lo, old_hi, scratch, fresh, lo, hi,
-    new_lo, new_hi
+    S,
+    image,
+    weight,
+    new,
+    s2,
+    vox,
+    bg,
+    contrast,
+    own,
+    old_lo,
+    old_hi,
+    scratch,
+    fresh,
+    lo,
+    hi,
+    new_lo,
+    new_hi,
 ):
     """Change of sum w (I - model)^2 if a droplet whose occupancy over the box [old_lo, old_hi)
     is ``own`` moves to ``new``; ``scratch`` gets dOcc over the union box [lo, hi), ``fresh``
@@ -345,7 +360,9 @@ def _sweep(
                 x = d * inv_2var / temperature
                 if x <= 0.0 or uniforms[i, kind] < math.exp(-x):
                     _apply(S, scratch, lo, hi)
-                    n_new = (new_hi[0] - new_lo[0]) * (new_hi[1] - new_lo[1]) * (new_hi[2] - new_lo[2])
+                    n_new = 1
+                    for a in range(3):
+                        n_new *= new_hi[a] - new_lo[a]
                     own[i, :n_new] = fresh[:n_new]
                     for a in range(3):
                         own_lo[i, a] = new_lo[a]

@@ -114,7 +114,6 @@ def _effective_variance_core(A_m, A_c, sA, sAc, b, la, n_iter, lo, hi):
     ln_A_c = np.log(A_c)
     n = A_m.shape[0]
     sq = np.empty(n)
-    v = np.empty(n)
     x = np.array([b, la])
     s2 = 0.05
     for _ in range(n_iter):
@@ -152,9 +151,7 @@ def _effective_variance_bootstrap(A_m, A_c, sA, sAc, b, la, n_iter, lo, hi, idx,
     Replicates in parallel."""
     for k in numba.prange(idx.shape[0]):
         j = idx[k]
-        bb, cc, ss = _effective_variance_core(
-            A_m[j], A_c[j], sA[j], sAc[j], b, la, n_iter, lo, hi
-        )
+        bb, cc, ss = _effective_variance_core(A_m[j], A_c[j], sA[j], sAc[j], b, la, n_iter, lo, hi)
         out[k, 0] = bb
         out[k, 1] = cc + bb * ss * ss / 2
 

@@ -153,12 +153,7 @@ def test_support_box_holds_every_non_zero_occupancy():
 def test_sweeps_keep_stored_occupancies_and_sum_consistent(small_pair_stack):
     # the sweep updates the model sum S and each droplet's stored occupancy move by move; after
     # many moves both must equal what a fresh evaluation of the final droplets gives
-    from emulsion_fit.annealing import (
-        _add_spheres,
-        _own_occupancies,
-        _sweep,
-        effective_sigma_um,
-    )
+    from emulsion_fit.annealing import _add_spheres, _own_occupancies, _sweep, effective_sigma_um
 
     stack, truth = small_pair_stack
     vox = np.asarray(stack.voxel_size_um, float)
