@@ -414,6 +414,9 @@ def _calibrate_psf(stack, levels, centres_um, radii_um, opt):
             noise,
             initial_sigma_um=stack.psf_sigma_um,
             seed=opt["seed"],
+            # checking a given PSF takes one fit on the edges it selects: the check warns
+            # at 15 % mismatches, further rounds move the estimate by ~1 %
+            **({"max_rounds": 1} if given else {}),
         )
     except StackError:
         if not given:
@@ -651,9 +654,20 @@ def fit_stack(stack, progress=True, **options):
     if opt["polish_iterations"] > 0:
         c1, r1, h = polish_exact(stack, c1, r1, res.weight, n_iterations=opt["polish_iterations"])
         polish_hist += h
+        # The film is judged on the final droplets only: before this polish the facets'
+        # blurred tails have pulled the droplets together, so the gaps beside the facets read
+        # dark (a film of ~0.27 nominal on a stack that has none), and the facets given to
+        # the polish need their areas, not the film, which the polish does not model.
         for _ in range(opt["facet_rounds"]):
             prov, lv, image_model, facet_grey = _measure_calibrated(
-                stack, c1, r1, res.weight, facet_grey, measure, calibration, estimate_facets
+                stack,
+                c1,
+                r1,
+                res.weight,
+                facet_grey,
+                dict(measure, film_mode="off"),
+                calibration,
+                estimate_facets,
             )
             ok = prov.area_mea_um2 > 0
             c1, r1, h, cov = polish_exact(
