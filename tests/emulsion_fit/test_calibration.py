@@ -353,3 +353,27 @@ def test_film_detected_and_modelled_only_when_present():
 def _truth_index(con, truth):
     lookup = {tuple(p): k for k, p in enumerate(np.sort(truth["contacts"], axis=1))}
     return np.array([lookup[tuple(p)] for p in np.sort(con.pairs, axis=1)])
+
+
+def test_film_is_judged_on_the_final_droplets_only(monkeypatch, small_pair_stack):
+    """The facet measurements that feed the polish run without the film alternation (before
+    that polish the facets' tails have pulled the droplets together and the gaps beside the
+    facets read as a film that is not there); the measurements of the final droplets run it."""
+    import emulsion_fit.pipeline as pipeline
+
+    modes = []
+    measure = pipeline._measure
+
+    def spy(*args, film=None, **kwargs):
+        modes.append(None if film is None else film.get("mode"))
+        return measure(*args, film=film, **kwargs)
+
+    monkeypatch.setattr(pipeline, "_measure", spy)
+    stack, _truth = small_pair_stack
+    try:
+        pipeline.fit_stack(stack, progress=False, n_sweeps=2, min_contacts=1, n_bootstrap=50)
+    except StackError:
+        pass  # five droplets make too few contacts for some of the checks' fits
+    first_auto = modes.index("auto")
+    assert first_auto > 0 and set(modes[:first_auto]) == {"off"}
+    assert set(modes[first_auto:]) == {"auto"}
