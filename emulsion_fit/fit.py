@@ -114,6 +114,8 @@ def _effective_variance_core(A_m, A_c, sA, sAc, b, la, n_iter, lo, hi):
     ln_A_c = np.log(A_c)
     n = A_m.shape[0]
     sq = np.empty(n)
+    mu = np.empty(n)
+    tail = np.empty(n)
     x = np.array([b, la])
     s2 = 0.05
     for _ in range(n_iter):
@@ -129,14 +131,16 @@ def _effective_variance_core(A_m, A_c, sA, sAc, b, la, n_iter, lo, hi):
             x[a] = min(max(x[a], lo[a] + 1e-9), hi[a] - 1e-9)
         _frozen_variance_solve(A_m, ln_A_c, sq, x, lo, hi)
         # moment condition for the scatter: sum r^2 / v = N - 2, solved by bisection in s^2
+        for i in range(n):
+            mu[i] = math.exp((ln_A_c[i] - x[1]) / x[0])
+            t = mu[i] / (x[0] * A_c[i])
+            tail[i] = t * t * sAc[i] ** 2
         s_lo, s_hi = 0.0, 4.0
         for _k in range(40):
             mid = 0.5 * (s_lo + s_hi)
             chi2 = 0.0
             for i in range(n):
-                mu = math.exp((ln_A_c[i] - x[1]) / x[0])
-                t = mu / (x[0] * A_c[i])
-                chi2 += (A_m[i] - mu) ** 2 / (sA[i] ** 2 + mid * mu * mu + t * t * sAc[i] ** 2)
+                chi2 += (A_m[i] - mu[i]) ** 2 / (sA[i] ** 2 + mid * mu[i] * mu[i] + tail[i])
             if chi2 > n - 2:
                 s_lo = mid
             else:
