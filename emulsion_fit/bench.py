@@ -405,6 +405,7 @@ def _write_robustness(base, rows, box_length_um, seed, cpu):
             "area_exponent",
             "b_error",
             "b_covered",
+            "b_covered_with_systematic",
             "a_rel_error",
             "n_contacts",
             "warnings",

@@ -177,7 +177,10 @@ def format_report(law):
         )
     ci_sys = r.get("checks", {}).get("ci_area_exponent_with_systematic")
     if ci_sys:
-        lines.append(f"b with the orientation systematic: [{ci_sys[0]:.3f}, {ci_sys[1]:.3f}]")
+        names = " and ".join(
+            n.replace("_", " ") for n in r["checks"].get("systematic_from", ["orientation_split"])
+        )
+        lines.append(f"b with the systematic of the {names}: [{ci_sys[0]:.3f}, {ci_sys[1]:.3f}]")
     stages = ", ".join(f"{k[:-2]} {v:.0f} s" for k, v in r.get("wall_time_s", {}).items())
     lines.append(f"time: {stages}")
     for w in r.get("warnings", []):

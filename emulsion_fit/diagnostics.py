@@ -272,6 +272,28 @@ def radius_definition_split(contacts_other, selected_other, fit, definition, fit
     )
 
 
+#: the checks whose disagreement, when they warn, is a systematic error of b
+SYSTEMATIC_SPLITS = ("orientation_split", "estimator_split")
+
+
+def interval_with_systematic(fit, checks, warnings):
+    """The interval of b widened by the systematic errors the splits that warned have shown.
+
+    Each warned split (:data:`SYSTEMATIC_SPLITS`) compares two readings of b that agree when
+    the model holds; half their difference is taken as a systematic half-width and added to
+    the interval's half-width in quadrature (the estimates' errors are independent of the
+    sampling error). Returns ``([low, high], names of the splits)``, or None when no split
+    warned (the interval stands as it is).
+    """
+    warned = {w["code"] for w in warnings}
+    splits = [c for c in SYSTEMATIC_SPLITS if c in warned and checks.get(c) is not None]
+    if not splits:
+        return None
+    half = np.diff(fit.ci_area_exponent)[0] / 2
+    total = float(np.sqrt(half**2 + sum((checks[c]["difference"] / 2) ** 2 for c in splits)))
+    return [fit.area_exponent - total, fit.area_exponent + total], splits
+
+
 def result_warnings(checks, thresholds=THRESHOLDS):
     """Warnings from the residual, facet-significance and orientation checks."""
     out = []

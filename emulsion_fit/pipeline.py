@@ -795,14 +795,9 @@ def fit_stack(stack, progress=True, **options):
     checks, warnings = _model_checks(
         stack, after, sel_after, image_model, res.weight, c1, r1, calibration, fit_kw, split
     )
-    if any(w["code"] == "orientation_split" for w in warnings):
-        # the two orientations' disagreement is a systematic error of b: widen by half of it
-        half = np.diff(fit_after.ci_area_exponent)[0] / 2
-        total = np.hypot(half, checks["orientation_split"]["difference"] / 2)
-        checks["ci_area_exponent_with_systematic"] = [
-            fit_after.area_exponent - total,
-            fit_after.area_exponent + total,
-        ]
+    systematic = diagnostics.interval_with_systematic(fit_after, checks, warnings)
+    if systematic is not None:
+        checks["ci_area_exponent_with_systematic"], checks["systematic_from"] = systematic
     # the image cannot tell a volume-conserving droplet from a truncated sphere: what the law
     # would be under the other meaning of "undeformed radius"
     other = "volume" if opt["radius_definition"] == "sphere" else "sphere"

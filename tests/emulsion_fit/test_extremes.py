@@ -179,3 +179,33 @@ def test_estimator_split_is_silent_when_both_estimators_read_the_areas_and_fires
     ]
     # the conservative error: independent intervals in quadrature
     assert estimator_split(contacts(matched), selected, fit, "m", "i", kw)["sigmas"] < 1e-6
+
+
+def test_interval_with_systematic_widens_by_each_warned_split_only():
+    """Half of each warned split's difference joins the interval's half-width in quadrature;
+    a split that stayed silent, or no warning at all, leaves the interval alone."""
+    from types import SimpleNamespace
+
+    from emulsion_fit.diagnostics import interval_with_systematic
+
+    fit = SimpleNamespace(area_exponent=0.80, ci_area_exponent=(0.77, 0.83))
+    checks = {
+        "orientation_split": {"difference": 0.08},
+        "estimator_split": {"difference": -0.06},
+    }
+
+    def warned(*codes):
+        return [{"code": c} for c in codes]
+
+    assert interval_with_systematic(fit, checks, warned("contact_residual")) is None
+    (lo, hi), names = interval_with_systematic(fit, checks, warned("orientation_split"))
+    assert names == ["orientation_split"]
+    assert (lo, hi) == pytest.approx((0.80 - 0.05, 0.80 + 0.05))  # hypot(0.03, 0.04)
+    (lo, hi), names = interval_with_systematic(
+        fit, checks, warned("estimator_split", "orientation_split")
+    )
+    assert names == ["orientation_split", "estimator_split"]
+    half = np.sqrt(0.03**2 + 0.04**2 + 0.03**2)
+    assert (lo, hi) == pytest.approx((0.80 - half, 0.80 + half))
+    # a warning whose check was not recorded (the other fit failed) adds nothing
+    assert interval_with_systematic(fit, {}, warned("estimator_split")) is None
