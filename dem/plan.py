@@ -640,8 +640,8 @@ def calibrate(family, threads, startup=True) -> dict:
     -------
     dict
         Per cost ``[a (s), b (s per particle)]``: ``gas_step``, ``dense_step``,
-        ``relax_step``, ``sample``, ``write``, ``start``; ``startup_s``; the measured points; the load average and time
-        of the calibration.
+        ``relax_step``, ``sample``, ``write``, ``start``; ``startup_s``; the measured points;
+        the load average and time of the calibration.
     """
     # warm the kernels (loading them from the cache is start-up time, not step time)
     _timed_run(parse_scene(calibration_scene_text(family, 64, threads, relax_steps=50)))

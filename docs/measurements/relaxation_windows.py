@@ -68,9 +68,11 @@ def table(d):
     out = full.groupby(["frictional", "relaxation_method", "interval"])["windows"].agg(
         ["size", "mean", "median"]
     )
-    out["fraction_of_budget"] = (d["windows"] / d["budget_windows"]).groupby(
-        [d["frictional"], d["relaxation_method"], d["interval"]]
-    ).mean()
+    out["fraction_of_budget"] = (
+        (d["windows"] / d["budget_windows"])
+        .groupby([d["frictional"], d["relaxation_method"], d["interval"]])
+        .mean()
+    )
     return out
 
 

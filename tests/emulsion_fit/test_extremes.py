@@ -189,10 +189,7 @@ def test_interval_with_systematic_widens_by_each_warned_split_only():
     from emulsion_fit.diagnostics import interval_with_systematic
 
     fit = SimpleNamespace(area_exponent=0.80, ci_area_exponent=(0.77, 0.83))
-    checks = {
-        "orientation_split": {"difference": 0.08},
-        "estimator_split": {"difference": -0.06},
-    }
+    checks = {"orientation_split": {"difference": 0.08}, "estimator_split": {"difference": -0.06}}
 
     def warned(*codes):
         return [{"code": c} for c in codes]
