@@ -281,8 +281,8 @@ def interval_with_systematic(fit, checks, warnings):
 
     Each warned split (:data:`SYSTEMATIC_SPLITS`) compares two readings of b that agree when
     the model holds; half their difference is taken as a systematic half-width and added to
-    the interval's half-width in quadrature (the estimates' errors are independent of the
-    sampling error). Returns ``([low, high], names of the splits)``, or None when no split
+    the interval's half-width in quadrature (taken as independent of the sampling error).
+    Returns ``([low, high], names of the splits)``, or None when no split
     warned (the interval stands as it is).
     """
     warned = {w["code"] for w in warnings}
