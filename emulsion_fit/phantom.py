@@ -1453,6 +1453,8 @@ def _truth(sc, n_all, n_win):
         "voxel_size_um": list(o["voxel_size_um"]),
         "supersample": o["supersample"],
         "voxel_centre_convention": "voxel (k, j, i) centre at (k dz, j dy, i dx) um",
+        # the same as a number: voxel k's centre at (k + offset) d (the stack format's is 1/2)
+        "voxel_centre_offset": 0.0,
         "window_lo_um": g["win_lo"].tolist(),
         "window_hi_um": g["win_hi"].tolist(),
         "render_grid_lo_um": g["grid_lo"].tolist(),

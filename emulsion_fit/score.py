@@ -56,6 +56,12 @@ def score(results, truth, extent_um):
     """
     # fitted spheres are compared with the drawn ones (older stacks drew the undeformed R)
     tc, tr = truth["centres_um"], truth.get("sphere_radii_um", truth["radii_um"])
+    # a generator may centre voxel k at (k + offset) d (the phantom: offset 0); the fit uses the
+    # stack format's (k + 1/2) d
+    attrs = truth.get("attrs", {})
+    offset = float(attrs.get("voxel_centre_offset", 0.5))
+    if offset != 0.5:
+        tc = tc + (0.5 - offset) * np.asarray(attrs["voxel_size_um"], float)
     inside = np.all((tc >= 0) & (tc < extent_um), axis=1)
     out = {}
     for stage in ("initial", "annealed"):
@@ -87,7 +93,7 @@ def score(results, truth, extent_um):
             whole_radius_rms_um=float(np.sqrt(np.mean(errw_r**2))) if whole.any() else float("nan"),
         )
         out[stage]["_match"] = m
-    plant = truth["attrs"]
+    plant = attrs
     for tag, stage in (("before", "initial"), ("after", "annealed")):
         pairs = results[f"contacts_{tag}/pairs"]
         sel = results[f"contacts_{tag}/selected"].astype(bool)

@@ -339,3 +339,37 @@ def test_write_phantom_round_trip(tmp_path):
     assert np.array_equal(t["contacts"], truth["contacts"])
     assert t["attrs"]["n_contacts"] == truth["attrs"]["n_contacts"]
     assert t["attrs"]["area_prefactor"] == 2.2
+
+
+def test_score_compares_centres_in_the_stack_format_s_voxel_convention():
+    """The phantom centres voxel k at k d, the stack format (and the fit) at (k + 1/2) d: a fit
+    that finds the phantom's droplets exactly scores a centre error of 0, not half a voxel."""
+    from emulsion_fit.score import score
+
+    vox = np.array([0.3, 0.2, 0.2])
+    centres = np.array([[4.0, 4.0, 4.0], [4.0, 4.0, 9.5], [9.0, 5.0, 6.0]])
+    radii = np.array([2.0, 2.5, 2.2])
+    attrs = dict(area_prefactor=2.2, area_exponent=0.85, area_scatter=0.0, voxel_size_um=vox)
+    truth = dict(
+        centres_um=centres,
+        radii_um=radii,
+        contacts=np.zeros((0, 2), int),
+        attrs=dict(attrs, voxel_centre_offset=0.0),
+    )
+    found = centres + vox / 2  # the same droplets in the format's coordinates
+    results = {}
+    for stage in ("initial", "annealed"):
+        results[f"droplets/{stage}_centres_um"] = found
+        results[f"droplets/{stage}_radii_um"] = radii
+    for tag in ("before", "after"):
+        results[f"contacts_{tag}/pairs"] = np.zeros((0, 2), int)
+        results[f"contacts_{tag}/selected"] = np.zeros(0, bool)
+        for k in ("area_mea_um2", "area_cal_um2", "xi_um"):
+            results[f"contacts_{tag}/{k}"] = np.zeros(0)
+    extent = np.array([14.0, 14.0, 14.0])
+    s = score(results, truth, extent)
+    assert s["annealed"]["centre_rms_um"] == pytest.approx(0.0, abs=1e-12)
+    assert s["annealed"]["recall"] == 1.0
+    # a truth in the format's own convention (synth's; no attribute) is compared as it is
+    s = score(results, dict(truth, attrs=attrs), extent)
+    assert s["annealed"]["centre_rms_um"] == pytest.approx(np.linalg.norm(vox / 2))
