@@ -28,6 +28,9 @@ from .reconstruction import render_facets, render_image_model
 #: facet model the areas are first measured with when the stack's calibration is estimated
 FACET_GREY_START = 210.0
 FACET_THICKNESS_START_UM = 0.4
+#: significance (A_mea / sigma) of the facets the first sheet calibration falls back on when
+#: too few of those >= 20 sigma are resolved (dim facets)
+FALLBACK_SIGNIFICANCE = 10.0
 
 #: ``matched``: plain integral, then the matched filter; ``integral``: plain integral only
 AREA_ESTIMATORS = ("matched", "integral")
@@ -510,17 +513,22 @@ def _calibrate_facets(
     sheet0 = (facet_grey - droplet) * thickness
     from .calibration import AREA_SCALES, AREA_SCALES_FINE
 
+    args = (stack, contacts, image_model, facet_grey - droplet, thickness, sheet0)
     cal = calibrate_facet_sheet(
-        stack,
-        contacts,
-        image_model,
-        facet_grey - droplet,
-        thickness,
-        sheet0,
+        *args,
         scales=AREA_SCALES_FINE if fine else AREA_SCALES,
         # a sheet assumed too bright makes every facet look small: be lenient at first
         min_resolution=1.5 if fine else 1.0,
     )
+    if cal is None and not fine:
+        # dim facets: too few bracketed among those >= 20 sigma. The first estimate may rest
+        # on more, noisier shapes (>= 10 sigma); the strict rounds after it then see the
+        # facets at their true size
+        cal = calibrate_facet_sheet(
+            *args, scales=AREA_SCALES, min_resolution=1.0, min_significance=FALLBACK_SIGNIFICANCE
+        )
+        if cal is not None:
+            record["facet_start_min_significance"] = FALLBACK_SIGNIFICANCE
     if cal is None and record.get("facet_source") == "estimated":
         return facet_grey  # keep the estimate of the previous round
     record["facet"] = cal.summary() if cal is not None else "not enough resolved facets"

@@ -377,3 +377,20 @@ def test_film_is_judged_on_the_final_droplets_only(monkeypatch, small_pair_stack
     first_auto = modes.index("auto")
     assert first_auto > 0 and set(modes[:first_auto]) == {"off"}
     assert set(modes[first_auto:]) == {"auto"}
+
+
+def test_dim_facets_are_calibrated_from_fainter_shapes_first():
+    """Facets 50 grey over the droplets (sheet 20 grey um against the assumed 48): measured
+    with the assumed sheet they look 2.4x too small, and too few of those >= 20 sigma are
+    bracketed by the trial discs. The first estimate falls back on those >= 10 sigma; the
+    strict rounds then see the facets at their size. Without it a came out 4x too large."""
+    from emulsion_fit.pipeline import fit_stack
+    from emulsion_fit.synth import synthesize
+
+    stack, _, _ = synthesize(box_length_um=20.0, seed=3, facet_grey=140.0)
+    r = fit_stack(stack, progress=False, n_sweeps=3, polish_iterations=1, n_bootstrap=50)
+    cal = r.calibration
+    assert cal["facet_source"] == "estimated"
+    assert cal["facet_start_min_significance"] == 10.0
+    assert cal["facet"]["sheet_grey_um"] == pytest.approx((140.0 - 90.0) * 0.4, rel=0.15)
+    assert "facet_calibration_missing" not in {w["code"] for w in r.warnings}
