@@ -320,3 +320,47 @@ def volume_conserving_radii(centres_um, radii_um, box_length_um=None, tolerance_
     raise ValueError(
         f"volume_conserving_radii: no convergence (largest step {np.max(np.abs(step)):.2e} um)"
     )
+
+
+def power_cell_sums(centres_um, radii_um, values, voxel_size_um, reach_um):
+    """Sum of ``values`` dV over each sphere's power (radical Voronoi) cell, um^3 per unit value.
+
+    A voxel belongs to the sphere i that minimises |p - c_i|^2 - R_i^2, the partition whose
+    faces are the radical planes the contacts lie in, and counts only within R_i +
+    ``reach_um`` of c_i (far pore voxels add noise, not volume). Voxel k is centred at
+    (k + 1/2) d.
+
+    Parameters
+    ----------
+    centres_um : ndarray, shape (N, 3)
+    radii_um : ndarray, shape (N,)
+    values : ndarray, shape of the image
+        For example the image's excess over the model, in droplet-occupancy units.
+    voxel_size_um : sequence of 3 floats
+    reach_um : float
+
+    Returns
+    -------
+    ndarray, shape (N,)
+    """
+    c = np.asarray(centres_um, float)
+    r = np.asarray(radii_um, float)
+    vox = np.asarray(voxel_size_um, float)
+    # the power diagram is the Voronoi diagram of the spheres lifted to 4-D, (c, sqrt(M - R^2))
+    lift = np.sqrt(np.max(r) ** 2 - r**2)
+    tree = cKDTree(np.hstack([c, lift[:, None]]))
+    out = np.zeros(len(r))
+    flat = np.asarray(values).reshape(-1)
+    nz, ny, nx = np.shape(values)
+    plane = ny * nx
+    iy, ix = np.divmod(np.arange(plane), nx)
+    for iz in range(nz):  # one z-plane at a time keeps the query's memory small
+        pts = np.column_stack(
+            [np.full(plane, (iz + 0.5) * vox[0]), (iy + 0.5) * vox[1], (ix + 0.5) * vox[2]]
+        )
+        _, owner = tree.query(np.column_stack([pts, np.zeros(plane)]))
+        near = np.sum((pts - c[owner]) ** 2, axis=1) < (r[owner] + reach_um) ** 2
+        out += np.bincount(
+            owner[near], weights=flat[iz * plane : (iz + 1) * plane][near], minlength=len(r)
+        )
+    return out * np.prod(vox)
