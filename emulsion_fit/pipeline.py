@@ -195,43 +195,55 @@ FILM_NOMINAL_THICKNESS_UM = 0.1
 FILM_MIN_NOMINAL = 0.05
 
 
-def _film_step(stack, centres, radii, contacts, image_model, contrast, noise, renders=None):
-    """Darkness of a film on the faces outside the facets, in units of a nominal film
-    (``FILM_NOMINAL_THICKNESS_UM`` of continuous phase), from the residual image.
+def _film_template(stack, centres, radii, contacts, contrast, thickness_um, renders=None):
+    """Unit film template, in grey levels per nominal film (``FILM_NOMINAL_THICKNESS_UM``),
+    for a film of thickness ``thickness_um`` on the faces outside the facets.
 
-    Per contact, the residual is projected on the film template (the face disc minus the
-    facet disc, darkened by the droplet contrast); the median over the contacts whose face
-    carries most of the template is the estimate, its standard error from their spread.
-    Returns (darkness, standard error, unit template in grey levels).
+    Between droplets whose free surfaces are the fitted spheres, a film of thickness h is
+    the slab |z| < h/2 about the radical plane cut from the spheres' union. The union widens
+    away from the plane (rho^2 = r_c^2 + 2 d_1 z - z^2 towards the centre of droplet 1, d_1
+    from it to the plane), so the slab holds pi (r_c^2 + d h / 4 - h^2 / 12) h, d the distance
+    of the centres: it is drawn as a disc of that mean area, less the facet. A film as thick
+    as the overlap is then a third more than the face disc pi r_c^2 h (measured: a film of
+    0.15 um read 0.196 um on the disc).
     """
-    from .contacts import match_facets
     from .synth import contact_geometry
 
     p = contacts.pairs
-    pts, nrm, rc = contact_geometry(
-        centres[p[:, 0]], centres[p[:, 1]], radii[p[:, 0]], radii[p[:, 1]]
-    )
+    c1, c2 = centres[p[:, 0]], centres[p[:, 1]]
+    pts, nrm, rc = contact_geometry(c1, c2, radii[p[:, 0]], radii[p[:, 1]])
+    d = np.linalg.norm(c2 - c1, axis=1)
+    h = float(thickness_um)
+    slab_area = np.pi * np.clip(rc**2 + d * h / 4 - h**2 / 12, 0, None)
     args = (stack.shape, stack.voxel_size_um, stack.psf_sigma_um, pts, nrm)
     face = _rendered(
         renders,
-        ("faces", p.tobytes()) + _droplets_key(stack, centres, radii),
-        lambda: render_facets(*args, np.pi * rc**2, FILM_NOMINAL_THICKNESS_UM),
+        ("film", h, p.tobytes()) + _droplets_key(stack, centres, radii),
+        lambda: render_facets(*args, slab_area, FILM_NOMINAL_THICKNESS_UM),
     )
     facet = render_facets(*args, np.clip(contacts.area_mea_um2, 0, None), FILM_NOMINAL_THICKNESS_UM)
-    unit = (-contrast * np.clip(face - facet, 0, None)).astype(np.float32)
-    resid = stack.image.astype(np.float32) - image_model
-    rt, tt = match_facets(stack, contacts, resid, unit)
+    return (-contrast * np.clip(face - facet, 0, None)).astype(np.float32)
+
+
+def _film_step(stack, contacts, residual, unit, noise):
+    """Darkness of the film the residual image still holds, in nominal films: per contact,
+    the residual projected on the film template; the median over the contacts whose face
+    carries most of the template is the estimate, its standard error from their spread.
+    Returns (darkness, standard error)."""
+    from .contacts import match_facets
+
+    rt, tt = match_facets(stack, contacts, residual, unit)
     use = contacts.inside & (tt > 0)
     if use.sum() == 0:
-        return 0.0, np.inf, unit
+        return 0.0, np.inf
     if use.sum() < 10:
         # too few for a spread: the pooled projection and its noise error
-        return float(rt[use].sum() / tt[use].sum()), noise / np.sqrt(tt[use].sum()), unit
+        return float(rt[use].sum() / tt[use].sum()), noise / np.sqrt(tt[use].sum())
     use &= tt > np.median(tt[use])
     beta = rt[use] / tt[use]
     med = float(np.median(beta))
     se = float(1.2533 * 1.4826 * np.median(np.abs(beta - med)) / np.sqrt(len(beta)))
-    return med, se, unit
+    return med, se
 
 
 def _droplets_key(stack, centres, radii):
@@ -397,20 +409,23 @@ def _measure(
     if film is not None and film.get("mode") == "auto" and len(con.pairs):
         # a dark film of continuous phase on the faces around the facets: estimate its
         # darkness from the image, and only if it is there put it into the model
-        film_model = np.zeros(stack.shape, np.float32)
         total = 0.0
+
+        def template(darkness):
+            return _film_template(
+                stack, centres, radii, con, contrast, darkness * FILM_NOMINAL_THICKNESS_UM, renders
+            )
+
         # each step is a projection with the facets held: a few alternations converge
         for _ in range(4):
-            step, se, unit = _film_step(
-                stack, centres, radii, con, image_model, contrast, noise, renders
-            )
+            resid = stack.image.astype(np.float32) - image_model
+            step, se = _film_step(stack, con, resid, template(total), noise)
             if film.get("darkness") is None:
                 film.update(darkness=0.0, se=se)
             if not (step > 3 * se and total + step > FILM_MIN_NOMINAL):
                 break
             total += step
-            film_model += step * unit
-            con, image_model = areas(model + film_model)
+            con, image_model = areas(model + total * template(total))
         film.update(
             darkness=float(total),
             se=float(se),

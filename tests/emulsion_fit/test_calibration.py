@@ -237,10 +237,11 @@ def test_droplet_model_alone_reads_no_facet(normal):
             assert abs(_area(stack, c, r, matched)) < 0.05
 
 
-def _pairs_stack(film=False, seed=3):
-    """Eight pairs of droplets (R = 2.5 um, xi = 0.3 um) with normals of every kind on a
-    2 x 2 x 2 lattice, rendered by the phantom with noise: enough resolved facets to
-    calibrate the sheet brightness, and to see a film."""
+def _pairs_stack(film=False, seed=3, offset_um=2.2, shape="truncated_spheres"):
+    """Eight pairs of droplets (R = 2.5 um, centres 2 ``offset_um`` apart: xi = 0.3 um) with
+    normals of every kind on a 2 x 2 x 2 lattice, rendered by the phantom with noise: enough
+    resolved facets to calibrate the sheet brightness, and to see a film. Returns the
+    free-surface spheres (R' for volume-conserving droplets)."""
     from emulsion_fit.phantom import render_phantom
 
     rng = np.random.default_rng(seed)
@@ -249,7 +250,7 @@ def _pairs_stack(film=False, seed=3):
         n = rng.normal(size=3)
         n /= np.linalg.norm(n)
         mid = 6.5 + 12.0 * np.asarray(corner, float) + rng.uniform(-0.3, 0.3, 3)
-        centres += [mid - 2.2 * n, mid + 2.2 * n]
+        centres += [mid - offset_um * n, mid + offset_um * n]
     vox = np.array([0.3, 0.2, 0.2])
     stack, truth, _ = render_phantom(
         centres_um=np.array(centres),
@@ -257,13 +258,14 @@ def _pairs_stack(film=False, seed=3):
         box_length_um=25.0,
         voxel_size_um=tuple(vox),
         psf_sigma_um=(0.5, 0.17, 0.17),
-        shape="truncated_spheres",
+        shape=shape,
         facet_thickness_um=0.3,
         film=film,
         area_scatter=0.0,
         seed=seed,
     )
-    return stack, truth["centres_um"] + 0.5 * vox, truth["radii_um"], truth
+    radii = truth.get("sphere_radii_um", truth["radii_um"])
+    return stack, truth["centres_um"] + 0.5 * vox, radii, truth
 
 
 def _measure_pairs(stack, c, r, facet_grey, film=None):
@@ -348,6 +350,27 @@ def test_film_detected_and_modelled_only_when_present():
     # the phantom's film is 0.15 um of continuous phase
     assert on[0]["thickness_um"] == pytest.approx(0.15, rel=0.4)
     assert on[1] == pytest.approx(1.0, abs=0.12)
+
+
+def test_film_thickness_follows_the_slab_cut_from_the_spheres_union():
+    """A film of thickness h between droplets is the slab |z| < h/2 cut from the union of
+    their free-surface spheres, which widens away from the radical plane: as thick as the
+    overlap, it holds a third more than the face disc. Measured on the phantom's 0.15 um
+    film, for truncated and volume-conserving droplets at xi = 0.3 and 0.1 um: 0.129-0.174 um
+    and areas 0.965-1.075 of the truth; the face-disc template read 0.152-0.209 um and areas
+    up to 1.25."""
+    for offset, shape in (
+        (2.2, "truncated_spheres"),
+        (2.4, "truncated_spheres"),
+        (2.2, "volume_conserving"),
+        (2.4, "volume_conserving"),
+    ):
+        stack, c, r, truth = _pairs_stack(film=True, offset_um=offset, shape=shape)
+        record = {"mode": "auto"}
+        con, _levels, _model = _measure_pairs(stack, c, r, 205.0, film=record)
+        ratio = np.median(con.area_mea_um2 / truth["area_true_um2"][_truth_index(con, truth)])
+        assert record["thickness_um"] == pytest.approx(0.15, rel=0.2), (offset, shape)
+        assert ratio == pytest.approx(1.0, abs=0.1), (offset, shape)
 
 
 def _truth_index(con, truth):
