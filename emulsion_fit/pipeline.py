@@ -22,8 +22,8 @@ from .contacts import Contacts, measure_contacts
 from .detection import detect_droplets, estimate_grey_levels
 from .fit import fit_power_law
 from .lawfile import law_from_fit
-from .packing import power_cell_sums, truncated_volumes, volume_equivalent_radii
-from .reconstruction import effective_sigma_um, render_facets, render_image_model
+from .packing import volume_equivalent_radii
+from .reconstruction import film_slab_areas_um2, render_facets, render_image_model
 
 #: facet model the areas are first measured with when the stack's calibration is estimated
 FACET_GREY_START = 210.0
@@ -60,8 +60,6 @@ DEFAULT_OPTIONS = dict(
     polish_iterations=3,
     facet_rounds=1,
     correct_radius_bias=True,
-    polish_weight="facets",
-    volume_source="spheres",
 )
 
 
@@ -112,48 +110,6 @@ def _overlap_with_radii(contacts, centres, radii):
     return out
 
 
-def image_volume_radii(
-    stack, centres, radii, contacts, levels, weight, facet_grey, thickness, renders=None
-):
-    """Volume radii from the image: each truncated sphere's volume plus the image's excess
-    over the model (spheres and facets, no film) in its power cell, in droplet units.
-
-    What the sphere model leaves out (a film's gap, rounded rims, a bulge) the image still
-    holds: the blur moves brightness but conserves its integral, and what it moves across a
-    radical plane the neighbour's side gives back. Voxels with zero weight (facets, saturated)
-    count as the model.
-    """
-    bg, contrast = levels
-    occ = _rendered(
-        renders,
-        ("spheres",) + _droplets_key(stack, centres, radii),
-        lambda: render_image_model(
-            stack.shape, stack.voxel_size_um, stack.psf_sigma_um, centres, radii, 0.0, 1.0
-        ),
-    )
-    model = bg + contrast * occ
-    ok = contacts.area_mea_um2 > 0
-    if ok.any():
-        fac = render_facets(
-            stack.shape,
-            stack.voxel_size_um,
-            stack.psf_sigma_um,
-            contacts.points_um[ok],
-            contacts.normals[ok],
-            contacts.area_mea_um2[ok],
-            thickness,
-        )
-        model = model + (facet_grey - bg - contrast) * fac
-    excess = np.where(weight.astype(bool), (stack.image - model) / contrast, 0.0)
-    sigma = effective_sigma_um(stack.psf_sigma_um, stack.voxel_size_um)
-    dv = power_cell_sums(centres, radii, excess, stack.voxel_size_um, 3.0 * float(sigma.max()))
-    volume = truncated_volumes(centres, radii) + dv
-    out = np.full(len(volume), np.nan)
-    good = volume > 0
-    out[good] = np.cbrt(volume[good] * 3 / (4 * np.pi))
-    return out
-
-
 def _select(contacts, opt, extra=None):
     """Contacts that enter the fit.
 
@@ -197,29 +153,16 @@ FILM_MIN_NOMINAL = 0.05
 
 def _film_template(stack, centres, radii, contacts, contrast, thickness_um, renders=None):
     """Unit film template, in grey levels per nominal film (``FILM_NOMINAL_THICKNESS_UM``),
-    for a film of thickness ``thickness_um`` on the faces outside the facets.
-
-    Between droplets whose free surfaces are the fitted spheres, a film of thickness h is
-    the slab |z| < h/2 about the radical plane cut from the spheres' union. The union widens
-    away from the plane (rho^2 = r_c^2 + 2 d_1 z - z^2 towards the centre of droplet 1, d_1
-    from it to the plane), so the slab holds pi (r_c^2 + d h / 4 - h^2 / 12) h, d the distance
-    of the centres: it is drawn as a disc of that mean area, less the facet. A film as thick
-    as the overlap is then a third more than the face disc pi r_c^2 h (measured: a film of
-    0.15 um read 0.196 um on the disc).
-    """
-    from .synth import contact_geometry
-
-    p = contacts.pairs
-    c1, c2 = centres[p[:, 0]], centres[p[:, 1]]
-    pts, nrm, rc = contact_geometry(c1, c2, radii[p[:, 0]], radii[p[:, 1]])
-    d = np.linalg.norm(c2 - c1, axis=1)
-    h = float(thickness_um)
-    slab_area = np.pi * np.clip(rc**2 + d * h / 4 - h**2 / 12, 0, None)
+    for a film of thickness ``thickness_um`` on the faces outside the facets: the slab cut
+    from the spheres' union (:func:`~.reconstruction.film_slab_areas_um2`) less the facet,
+    darkened by the droplet contrast."""
+    slab, pts, nrm = film_slab_areas_um2(centres, radii, contacts.pairs, thickness_um)
     args = (stack.shape, stack.voxel_size_um, stack.psf_sigma_um, pts, nrm)
     face = _rendered(
         renders,
-        ("film", h, p.tobytes()) + _droplets_key(stack, centres, radii),
-        lambda: render_facets(*args, slab_area, FILM_NOMINAL_THICKNESS_UM),
+        ("film", float(thickness_um), contacts.pairs.tobytes())
+        + _droplets_key(stack, centres, radii),
+        lambda: render_facets(*args, slab, FILM_NOMINAL_THICKNESS_UM),
     )
     facet = render_facets(*args, np.clip(contacts.area_mea_um2, 0, None), FILM_NOMINAL_THICKNESS_UM)
     return (-contrast * np.clip(face - facet, 0, None)).astype(np.float32)
@@ -719,30 +662,13 @@ def fit_stack(stack, progress=True, **options):
     cov = None
     bias = 0.0
     if opt["polish_iterations"] > 0:
-        if opt["polish_weight"] == "free_surface":
-            from .contacts import facet_cylinder_mask
-
-            for _ in range(opt["facet_rounds"] + 1):
-                free = res.weight.astype(bool) & ~facet_cylinder_mask(stack, c1, r1)
-                c1, r1, h, cov = polish_exact(
-                    stack,
-                    c1,
-                    r1,
-                    free.astype(np.uint8),
-                    n_iterations=opt["polish_iterations"],
-                    return_covariance=True,
-                )
-                polish_hist += h
-        else:
-            c1, r1, h = polish_exact(
-                stack, c1, r1, res.weight, n_iterations=opt["polish_iterations"]
-            )
-            polish_hist += h
+        c1, r1, h = polish_exact(stack, c1, r1, res.weight, n_iterations=opt["polish_iterations"])
+        polish_hist += h
         # The film is judged on the final droplets only: before this polish the facets'
         # blurred tails have pulled the droplets together, so the gaps beside the facets read
         # dark (a film of ~0.27 nominal on a stack that has none), and the facets given to
         # the polish need their areas, not the film, which the polish does not model.
-        for _ in range(opt["facet_rounds"] if opt["polish_weight"] == "facets" else 0):
+        for _ in range(opt["facet_rounds"]):
             prov, lv, image_model, facet_grey = _measure_calibrated(
                 stack,
                 c1,
@@ -798,16 +724,8 @@ def fit_stack(stack, progress=True, **options):
         **{k: v for k, v in measure.items() if k != "film_mode"},
     )
     if opt["radius_definition"] == "volume":
-        if opt["volume_source"] == "image":
-            common = dict(facet_grey=facet_grey, thickness=thickness, renders=measure["renders"])
-            rv1 = image_volume_radii(
-                stack, c1, r1, after, levels_after, weight=res.weight, **common
-            )
-            rv0 = image_volume_radii(stack, c0, r0, before, _lv, w0, **common)
-        else:
-            rv1, rv0 = volume_equivalent_radii(c1, r1), volume_equivalent_radii(c0, r0)
-        after = _overlap_with_radii(after, c1, rv1)
-        before = _overlap_with_radii(before, c0, rv0)
+        after = _overlap_with_radii(after, c1, volume_equivalent_radii(c1, r1))
+        before = _overlap_with_radii(before, c0, volume_equivalent_radii(c0, r0))
     sel_before = _select(before, opt)
     times["contacts_before_s"] = time.perf_counter() - t
     dr = np.abs(r1 - r0) / r0

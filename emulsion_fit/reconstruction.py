@@ -446,6 +446,28 @@ def render_facets(shape, voxel_size_um, psf_sigma_um, points_um, normals, areas_
     )
 
 
+def film_slab_areas_um2(centres_um, radii_um, pairs, thickness_um):
+    """Mean cross-section of the film slab between each pair (um^2), and its geometry.
+
+    Between droplets whose free surfaces are the spheres, a film of thickness h is the slab
+    |z| < h/2 about the radical plane cut from the spheres' union. The union widens away from
+    the plane (rho^2 = r_c^2 + 2 d_1 z - z^2 towards the centre of droplet 1, d_1 from it to
+    the plane), so the slab holds pi (r_c^2 + d h / 4 - h^2 / 12) h, d the distance of the
+    centres: as thick as the overlap, a third more than the face disc pi r_c^2 h.
+
+    Returns
+    -------
+    areas_um2, points_um, normals
+    """
+    from .synth import contact_geometry
+
+    c1, c2 = centres_um[pairs[:, 0]], centres_um[pairs[:, 1]]
+    pts, nrm, rc = contact_geometry(c1, c2, radii_um[pairs[:, 0]], radii_um[pairs[:, 1]])
+    d = np.linalg.norm(c2 - c1, axis=1)
+    h = float(thickness_um)
+    return np.pi * np.clip(rc**2 + d * h / 4 - h**2 / 12, 0, None), pts, nrm
+
+
 def effective_sigma_um(psf_sigma_um, voxel_size_um):
     """PSF plus voxel averaging as one Gaussian: sigma_eff^2 = sigma_psf^2 + d^2 / 12 per axis."""
     return np.sqrt(

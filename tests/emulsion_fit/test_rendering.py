@@ -114,52 +114,6 @@ def test_volume_equivalent_radius_recovers_undeformed_radii_of_the_phantom():
     assert np.median(np.abs(r_vol - R)[whole]) < 0.35 * np.median(np.abs(Rp - R)[whole])
 
 
-def test_image_volume_radii_recover_the_undeformed_radii_the_truncated_spheres_miss():
-    """A film of continuous phase around the faces takes volume that the truncated sphere
-    (from the phantom's own free-surface spheres) still counts: 25 nm of radius, measured. The
-    image holds it: the excess of the image over the sphere model, summed over each power
-    cell, gives the radii back to 3 nm (noise-free render, invisible facets)."""
-    import types
-
-    from emulsion_fit.packing import volume_equivalent_radii
-    from emulsion_fit.phantom import render_phantom
-    from emulsion_fit.pipeline import image_volume_radii
-
-    stack, truth, _ = render_phantom(
-        box_length_um=20.0, seed=4, noise=False, supersample=1, film=True, facet_grey=95.0
-    )
-    c, R, Rp = truth["centres_um"], truth["radii_um"], truth["sphere_radii_um"]
-    whole = truth["whole_in_render_grid"]
-    no_facets = types.SimpleNamespace(area_mea_um2=np.zeros(0))
-    weight = np.ones(stack.shape, np.uint8)
-    from_image = image_volume_radii(stack, c, Rp, no_facets, (35.0, 60.0), weight, 95.0, 0.3)
-    truncated = volume_equivalent_radii(c, Rp)
-    err_image = np.median(np.abs(from_image - R)[whole])
-    err_truncated = np.median(np.abs(truncated - R)[whole])
-    assert err_truncated > 0.015
-    assert err_image < 0.006 and err_image < 0.3 * err_truncated
-
-
-def test_power_cell_sums_split_two_balls_at_their_radical_plane():
-    # ones summed within R + reach of each centre, on its side of the radical plane: a ball
-    # of radius R + reach minus the cap beyond the plane, in closed form
-    from emulsion_fit.packing import power_cell_sums
-
-    vox = (0.1, 0.1, 0.1)
-    shape = (80, 80, 140)
-    c = np.array([[4.0, 4.0, 4.0], [4.0, 4.0, 9.5]])
-    r = np.array([3.0, 2.5])
-    reach = 0.4
-    got = power_cell_sums(c, r, np.ones(shape), vox, reach)
-    d = 5.5
-    h1 = (d**2 + r[0] ** 2 - r[1] ** 2) / (2 * d)
-    rho = r + reach
-    want = 4 / 3 * np.pi * rho**3 - np.array(
-        [lens_cap_volume(rho[0], h1), lens_cap_volume(rho[1], d - h1)]
-    )
-    np.testing.assert_allclose(got, want, rtol=0.01)
-
-
 def test_volume_conserving_radii_give_each_cut_sphere_its_undeformed_volume():
     # closed form for a pair: 4/3 pi R'^3 minus the cap beyond the radical plane = 4/3 pi R^3
     from emulsion_fit.packing import volume_conserving_radii
