@@ -307,6 +307,7 @@ def _entry(case, steps):
         "neighbour_entries_per_particle": case["entries"],
         "phi": volume_fraction(settled.radius, settled.box_length),
         "time_step_s": case["dt"],
+        "skin_m": case["skin"],
         "rebuilds": case["rebuilds"],
         "neighbour_list_build_s": case["build_s"],
         "unbalanced_force_ratio": case["unbalanced_force_ratio"],
@@ -340,6 +341,7 @@ def _lammps_run(case, steps):
         time_step=case["dt"],
         ranks=case["threads"],
         velocity=settled.velocity,
+        skin=case["skin"],  # the same neighbour lists on both sides, not LAMMPS' 0.1 R_max
         **kw,
     )
     run["pair_style"] = "gran/hertz/history" if law.frictional else "table"
