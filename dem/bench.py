@@ -180,7 +180,8 @@ def run_bench(
     """Time each law at each thread count on the same packing; JSON-ready figures.
 
     ``threads`` lists thread counts (0: all cores). With ``lammps`` the peer runs the same
-    settled positions and velocities, time step and steps with as many MPI ranks as threads.
+    settled positions and velocities, time step, neighbour skin and steps with as many MPI
+    ranks as threads.
     Each side is timed ``repeat`` times and the best run kept: on a shared two-core machine
     single runs scatter by +-5 % and more (by up to 1.7x on a noisy host). Each repeat goes
     round all laws and thread counts on our engine and then on LAMMPS, so that a slow spell
