@@ -558,7 +558,12 @@ def main(argv=None):
         default="0",
         help="comma-separated thread counts, 0 = all cores (default 0; e.g. 1,2 to time both)",
     )
-    p.add_argument("--skin", type=float, default=0.1, help="neighbour skin, fraction of a diameter")
+    p.add_argument(
+        "--skin",
+        type=float,
+        default=0.1,
+        help="neighbour skin, fraction of a diameter (LAMMPS too, with --lammps)",
+    )
     p.add_argument(
         "--repeat", type=int, default=3, help="timed runs per law and side; the best is kept"
     )

@@ -327,7 +327,7 @@ def _gather_motion(block, m, pair_i, pair_j, velocity, angular_velocity):
     """Relative velocity and both spins of the m contacts of a block.
 
     Gathered for the contacts only, after the normal staging has dropped the entries not
-    in contact (a quarter of them in a dense packing): 7 % off the frictional pair loop at
+    in contact (a quarter of them in a dense packing): 5-8 % off the frictional pair loop at
     N = 10^4, against gathering them for every entry.
     """
     for c in range(m):
