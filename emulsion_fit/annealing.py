@@ -746,6 +746,7 @@ def polish_exact(
     facet_grey=210.0,
     facet_thickness_um=0.4,
     return_covariance=False,
+    rim_um=0.0,
 ):
     """Gauss-Newton refinement of the annealed droplets against the exact forward model.
 
@@ -755,7 +756,9 @@ def polish_exact(
     fixed point is the exact model's optimum; this removes the bias of the clipped-sum model
     at the necks of contacts. If ``facet_pairs`` and ``facet_areas_um2`` are given, the model
     also contains those facets (discs of the measured area in the current radical planes), so
-    that their blurred tails do not pull the droplets together.
+    that their blurred tails do not pull the droplets together. With ``rim_um`` > 0 the
+    spheres' contact lines are rounded over that width (``reconstruction.render_rim``): the
+    darker band about each face otherwise shrinks the spheres.
 
     Returns
     -------
@@ -791,6 +794,14 @@ def polish_exact(
             1.0,
             supersample=2,
         ).astype(np.float64)
+        if rim_um > 0:
+            from .packing import overlapping_pairs
+            from .reconstruction import render_rim
+
+            rp = overlapping_pairs(params[:, :3], params[:, 3])[0]
+            occ -= render_rim(
+                stack.shape, vox, stack.psf_sigma_um, params[:, :3], params[:, 3], rp, rim_um
+            )
         fac = np.zeros_like(occ)
         if facet_pairs is not None and len(facet_pairs):
             from .synth import contact_geometry

@@ -239,6 +239,12 @@ def robustness_row(c, box_length_um, fit_options):
         * c["facet_thickness_um"]
         # the phantom's facet has a Gaussian normal profile of that FWHM, synth's a slab
         * (math.sqrt(math.pi / (4 * math.log(2))) if c["generator"] == "phantom" else 1.0),
+        rim_true_um=truth.get("attrs", {}).get("edge_rounding_um", 0.0),
+        rim_estimate_um=r.calibration["rim"]["k_um"],
+        film_estimate_um=r.calibration.get("film", {}).get("thickness_um"),
+        # the law rests on the fit after annealing; the one before shows what annealing buys
+        b_before=r.fit_before.area_exponent if r.fit_before is not None else None,
+        a_before=r.fit_before.area_prefactor if r.fit_before is not None else None,
         warnings=";".join(w["code"] for w in r.warnings),
         **_check_values(r),
         wall_time_s=time.perf_counter() - t,
@@ -313,6 +319,11 @@ ROBUSTNESS_COLUMNS = [
     "psf_estimate",
     "sheet_true",
     "sheet_estimate",
+    "rim_true_um",
+    "rim_estimate_um",
+    "film_estimate_um",
+    "b_before",
+    "a_before",
     "warnings",
     "psf_reduced_chi2",
     "facet_log_ratio_spread",

@@ -92,6 +92,8 @@ def _fit_options(args):
         psf_sigma_um=tuple(args.psf_sigma) if args.psf_sigma else None,
         area_estimator=args.area_estimator,
         radius_definition=args.radius,
+        film=args.film,
+        rim=args.rim,
         method=args.method,
         deming_ratio=args.deming_ratio,
         n_bootstrap=args.bootstrap,
@@ -225,6 +227,20 @@ def _calibration_lines(cal):
         )
     else:
         out.append(f"facets ({cal.get('facet_source')}): {f}; used {sheet:.1f} grey um")
+    rim, film = cal.get("rim", {}), cal.get("film", {})
+    if rim.get("mode") == "auto":
+        if rim.get("applied"):
+            out.append(
+                f"contact lines rounded over {rim['k_um']:.3f} +- {rim['se_um']:.3f} um "
+                "(estimated; modelled)"
+            )
+        elif "k_upper_um" in rim:
+            out.append(f"contact lines sharp (estimated; rounding < {rim['k_upper_um']:.3f} um)")
+    if film.get("mode") == "auto" and "thickness_um" in film:
+        out.append(
+            f"film of continuous phase {film['thickness_um']:.3f} um (estimated; "
+            f"{'modelled' if film.get('applied') else 'none seen'})"
+        )
     return out
 
 
@@ -457,6 +473,21 @@ def build_parser():
         help="undeformed radius R in xi = (R1 + R2 - d) / 2: volume: the ball with the "
         "reconstructed droplet's volume (liquid droplets keep theirs; default); sphere: the "
         "fitted sphere's (the paper's reconstruction). fit reports b under the other too",
+    )
+    f.add_argument(
+        "--film",
+        choices=["auto", "off"],
+        default="auto",
+        help="a dark film of continuous phase on the faces around the facets: auto (default) "
+        "estimates its thickness from the image and models it if it is there",
+    )
+    f.add_argument(
+        "--rim",
+        choices=["auto", "off"],
+        default="auto",
+        help="contact lines rounded where the film meets the free surface (a darker band "
+        "about each face): auto (default) estimates the rounding width from the image and "
+        "models it if it is there; off: sharp creases, as the sphere union has",
     )
     f.add_argument(
         "--area-estimator",

@@ -253,11 +253,57 @@ def truncated_volumes(centres_um, radii_um, box_length_um=None):
     return volume
 
 
-def volume_equivalent_radii(centres_um, radii_um, box_length_um=None):
+def rim_volumes(centres_um, radii_um, rounding_um, box_length_um=None):
+    """Volume each droplet loses to its contact lines rounded over ``rounding_um`` (um^3).
+
+    The rounded droplet is smax(s, g; k) < 0, s and g its signed distances to the sphere and
+    to a face's plane, smax the polynomial smooth maximum over k. Near a face the two
+    distances differ by u = sqrt(rho^2 + h^2) - R (rho from the face's axis, h from the
+    centre to the plane), so the droplet lacks a sheet of t = (k / 4) (1 - |u| / k)^2_+. With
+    rho drho = (u + R) du its face integral is, m = min((R - h) / k, 1),
+
+        (pi k^2 / 2) [R / 3 + k / 12 + R (1 - (1 - m)^3) / 3 - k (m^2 / 2 - 2 m^3 / 3 + m^4 / 4)],
+
+    pi k^2 R / 3 once the overlap R - h exceeds k: the same for a small face as for a large
+    one, which is why the rounding costs small facets most.
+
+    Parameters
+    ----------
+    centres_um : ndarray, shape (N, 3)
+    radii_um : ndarray, shape (N,)
+    rounding_um : float
+        k; 0 gives zeros.
+    box_length_um : float, optional
+
+    Returns
+    -------
+    ndarray, shape (N,)
+    """
+    c = np.asarray(centres_um, float)
+    r = np.asarray(radii_um, float)
+    out = np.zeros(len(r))
+    k = float(rounding_um)
+    if k <= 0:
+        return out
+    pairs, _, _ = overlapping_pairs(c, r, box_length_um)
+    if len(pairs):
+        i, j = pairs[:, 0], pairs[:, 1]
+        d = _separations(c, pairs, box_length_um)
+        h_i = (d**2 + r[i] ** 2 - r[j] ** 2) / (2 * d)
+        for side, h in ((i, h_i), (j, d - h_i)):
+            R = r[side]
+            m = np.clip((R - h) / k, 0.0, 1.0)
+            inner = R * (1 - (1 - m) ** 3) / 3 - k * (m**2 / 2 - 2 * m**3 / 3 + m**4 / 4)
+            np.add.at(out, side, np.pi * k**2 / 2 * (R / 3 + k / 12 + inner))
+    return out
+
+
+def volume_equivalent_radii(centres_um, radii_um, box_length_um=None, rim_um=0.0):
     """Radius of the undeformed ball with each reconstructed droplet's volume.
 
     The droplet is its sphere cut by the radical planes of the spheres it overlaps
-    (:func:`truncated_volumes`). A liquid droplet keeps its volume when pressed, so this, not
+    (:func:`truncated_volumes`), less what its contact lines rounded over ``rim_um`` take
+    (:func:`rim_volumes`). A liquid droplet keeps its volume when pressed, so this, not
     the fitted sphere's radius, is the radius before deformation; the fitted sphere follows
     the free surface, which bulges out as the faces flatten.
 
@@ -268,6 +314,8 @@ def volume_equivalent_radii(centres_um, radii_um, box_length_um=None):
         Radii of the spheres the droplets are cut from.
     box_length_um : float, optional
         Periodic cube side; open space if omitted.
+    rim_um : float
+        Rounding width of the contact lines (0: sharp creases).
 
     Returns
     -------
@@ -275,7 +323,9 @@ def volume_equivalent_radii(centres_um, radii_um, box_length_um=None):
         NaN where the caps add up to more than the sphere (a droplet buried in its neighbours:
         no volume to speak of, and its contacts are left out).
     """
-    volume = truncated_volumes(centres_um, radii_um, box_length_um)
+    volume = truncated_volumes(centres_um, radii_um, box_length_um) - rim_volumes(
+        centres_um, radii_um, rim_um, box_length_um
+    )
     out = np.full(len(volume), np.nan)
     ok = volume > 0
     out[ok] = np.cbrt(volume[ok] * 3 / (4 * np.pi))

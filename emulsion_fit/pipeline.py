@@ -22,8 +22,8 @@ from .contacts import Contacts, measure_contacts
 from .detection import detect_droplets, estimate_grey_levels
 from .fit import fit_power_law
 from .lawfile import law_from_fit
-from .packing import volume_equivalent_radii
-from .reconstruction import film_slab_areas_um2, render_facets, render_image_model
+from .packing import overlapping_pairs, volume_equivalent_radii
+from .reconstruction import film_slab_areas_um2, render_facets, render_image_model, render_rim
 
 #: facet model the areas are first measured with when the stack's calibration is estimated
 FACET_GREY_START = 210.0
@@ -60,6 +60,7 @@ DEFAULT_OPTIONS = dict(
     polish_iterations=3,
     facet_rounds=1,
     correct_radius_bias=True,
+    rim="auto",
 )
 
 
@@ -149,6 +150,9 @@ def _sigma_xi(contacts, cov):
 FILM_NOMINAL_THICKNESS_UM = 0.1
 #: smallest film put into the model, in units of the nominal thickness (5 nm)
 FILM_MIN_NOMINAL = 0.05
+#: rounding width the first template of a contact line's rim is drawn with (um); the estimate
+#: scales it by the square root of the fitted amplitude (the rim's volume goes as k^2)
+RIM_START_UM = 0.1
 
 
 def _film_template(stack, centres, radii, contacts, contrast, thickness_um, renders=None):
@@ -184,6 +188,33 @@ def _film_step(stack, contacts, residual, unit, noise):
         return float(rt[use].sum() / tt[use].sum()), noise / np.sqrt(tt[use].sum())
     use &= tt > np.median(tt[use])
     beta = rt[use] / tt[use]
+    med = float(np.median(beta))
+    se = float(1.2533 * 1.4826 * np.median(np.abs(beta - med)) / np.sqrt(len(beta)))
+    return med, se
+
+
+def _rim_step(stack, contacts, residual, unit, swell, noise):
+    """Rounding the residual image still holds, in units of the rim template ``unit``: per
+    contact, the residual projected on the rim and on ``swell`` (both droplets' spheres grown
+    alike) together, so that a radius error of a few nm, which darkens or lightens the same
+    crease, is not read as a rim; the median over the contacts whose face carries most of the
+    rim, and its standard error from their spread. Returns (step, standard error)."""
+    from .contacts import match_facets
+
+    r1, t11 = match_facets(stack, contacts, residual, unit)
+    r2, t22 = match_facets(stack, contacts, residual, swell)
+    t12, _ = match_facets(stack, contacts, unit, swell)
+    det = t11 * t22 - t12**2
+    use = contacts.inside & (t11 > 0) & (det > 1e-6 * t11 * t22)
+    if use.sum() == 0:
+        return 0.0, np.inf
+    if use.sum() < 10:
+        # too few for a spread: the pooled projection and the noise-free solve's spread
+        T = np.array([[t11[use].sum(), t12[use].sum()], [t12[use].sum(), t22[use].sum()]])
+        beta = np.linalg.solve(T, [r1[use].sum(), r2[use].sum()])[0]
+        return float(beta), float(noise * np.sqrt(np.linalg.inv(T)[0, 0]))
+    use &= t11 > np.median(t11[use])
+    beta = (t22[use] * r1[use] - t12[use] * r2[use]) / det[use]
     med = float(np.median(beta))
     se = float(1.2533 * 1.4826 * np.median(np.abs(beta - med)) / np.sqrt(len(beta)))
     return med, se
@@ -227,6 +258,7 @@ def _measure(
     min_template_area_um2=0.05,
     film=None,
     renders=None,
+    rim=None,
 ):
     """Facet areas against the exact sphere-union model (2x supersampled).
 
@@ -240,6 +272,10 @@ def _measure(
        cylinder with r = I - M - F: the facet's own blurred profile weights the voxels, so the
        droplet surfaces crossing the cylinder (where nm radius errors leave residuals) hardly
        count, and the noise is ~3x lower than the plain integral's. Standard errors follow.
+    4. With ``rim`` {"mode": "auto"}: the rounding of the contact lines (a darker band about
+       each face, ``render_rim``) estimated from the residual and, if there, kept in the model;
+       its width goes to ``rim["k_um"]`` and is where the next call starts. Then the film
+       (``film``), with the rim in the model.
     """
     from .contacts import facet_cylinder_mask
     from .synth import contact_geometry
@@ -348,7 +384,54 @@ def _measure(
             image_model = model + fac_grey
         return con, image_model
 
-    con, image_model = areas(model)
+    rim = {"mode": "off", "k_um": 0.0} if rim is None else rim
+    k = float(rim.get("k_um", 0.0))
+    rim_pairs = overlapping_pairs(centres, radii)[0]
+    grid = (stack.shape, stack.voxel_size_um, stack.psf_sigma_um)
+
+    def with_rim(k_um):
+        """The droplet model with contact lines rounded over ``k_um``."""
+        if k_um <= 0:
+            return model
+        return model + _rendered(
+            renders,
+            ("rim", float(k_um)) + key,
+            lambda: -contrast * render_rim(*grid, centres, radii, rim_pairs, k_um),
+        )
+
+    def swell():
+        """The droplets' model grown by 10 nm, less the model."""
+        grown = _rendered(
+            renders,
+            ("spheres",) + _droplets_key(stack, centres, radii + 0.01),
+            lambda: render_image_model(*grid, centres, radii + 0.01, 0.0, 1.0),
+        )
+        return contrast * (grown - occ)
+
+    con, image_model = areas(with_rim(k))
+    if rim.get("mode") == "auto" and len(con.pairs):
+        # the rim takes a volume ~ k^2 from the union's crease: the residual's projection on
+        # the rim at the current k (at RIM_START_UM while none is modelled) rescales k by the
+        # square root of what the image holds
+        for _ in range(4):
+            k_t = k if k > 0 else RIM_START_UM
+            resid = stack.image.astype(np.float32) - image_model
+            step, se = _rim_step(stack, con, resid, with_rim(k_t) - model, swell(), noise)
+            if k == 0 and not step > 3 * se:
+                # none seen: the widest rounding within 3 standard errors of the image
+                rim.update(k_upper_um=float(k_t * np.sqrt(max(step, 0.0) + 3 * se)))
+                break
+            scale = np.sqrt(max(step + (k > 0), 0.0))
+            k_new = k_t * scale
+            rim.update(se_um=float(0.5 * k_t * se / max(scale, 1e-3)))
+            if abs(k_new - k) < 0.03 * k_new:
+                break
+            k = float(k_new)
+            con, image_model = areas(with_rim(k))
+        if k > 0:
+            rim.pop("k_upper_um", None)
+        rim.update(k_um=k, applied=bool(k > 0))
+    model = with_rim(k)
     if film is not None and film.get("mode") == "auto" and len(con.pairs):
         # a dark film of continuous phase on the faces around the facets: estimate its
         # darkness from the image, and only if it is there put it into the model
@@ -481,7 +564,8 @@ def _measure_calibrated(
     depend on the areas, so one calibration is not yet self-consistent)."""
     film = record.setdefault("film", {})
     film["mode"] = measure["film_mode"]
-    kw = {k: v for k, v in measure.items() if k != "film_mode"}
+    rim = record.setdefault("rim", {"mode": "off", "k_um": 0.0})
+    kw = dict({k: v for k, v in measure.items() if k != "film_mode"}, rim=rim)
     con, levels, model = _measure(
         stack, centres, radii, weight, facet_grey=facet_grey, film=film, **kw
     )
@@ -596,6 +680,8 @@ def fit_stack(stack, progress=True, **options):
         raise StackError(f"{where}: change_tolerance={opt['change_tolerance']} must be in (0, 1]")
     if opt["film"] not in ("auto", "off"):
         raise StackError(f"{where}: film={opt['film']!r}; allowed ['auto', 'off']")
+    if opt["rim"] not in ("auto", "off"):
+        raise StackError(f"{where}: rim={opt['rim']!r}; allowed ['auto', 'off']")
     if opt["radius_definition"] not in RADIUS_DEFINITIONS:
         raise StackError(
             f"{where}: radius_definition={opt['radius_definition']!r}; allowed "
@@ -629,6 +715,7 @@ def fit_stack(stack, progress=True, **options):
     times["psf_s"] = time.perf_counter() - t
 
     facet_grey, thickness = _facet_start(opt)
+    calibration["rim"] = {"mode": opt["rim"], "k_um": 0.0}
     estimate_facets = opt["facet_grey"] is None
     measure = dict(
         renders={},
@@ -691,6 +778,7 @@ def fit_stack(stack, progress=True, **options):
                 facet_grey=facet_grey,
                 facet_thickness_um=thickness,
                 return_covariance=True,
+                rim_um=calibration["rim"]["k_um"],
             )
             polish_hist += h
     elif opt["correct_radius_bias"]:
@@ -721,11 +809,13 @@ def fit_stack(stack, progress=True, **options):
         w0,
         facet_grey=facet_grey,
         film={"mode": opt["film"]},
+        rim=dict(calibration["rim"], mode="off"),
         **{k: v for k, v in measure.items() if k != "film_mode"},
     )
+    rim_um = calibration["rim"]["k_um"]
     if opt["radius_definition"] == "volume":
-        after = _overlap_with_radii(after, c1, volume_equivalent_radii(c1, r1))
-        before = _overlap_with_radii(before, c0, volume_equivalent_radii(c0, r0))
+        after = _overlap_with_radii(after, c1, volume_equivalent_radii(c1, r1, rim_um=rim_um))
+        before = _overlap_with_radii(before, c0, volume_equivalent_radii(c0, r0, rim_um=rim_um))
     sel_before = _select(before, opt)
     times["contacts_before_s"] = time.perf_counter() - t
     dr = np.abs(r1 - r0) / r0
@@ -787,6 +877,7 @@ def fit_stack(stack, progress=True, **options):
         res.weight,
         facet_grey=facet_grey,
         film={"mode": opt["film"]},
+        rim=dict(calibration["rim"], mode="off"),
         **dict(
             {k: v for k, v in measure.items() if k != "film_mode"},
             matched_rounds=2 if other_estimator == "matched" else 0,
@@ -812,7 +903,7 @@ def fit_stack(stack, progress=True, **options):
     # would be under the other meaning of "undeformed radius"
     other = "volume" if opt["radius_definition"] == "sphere" else "sphere"
     alt = _overlap_with_radii(
-        after, c1, volume_equivalent_radii(c1, r1) if other == "volume" else r1
+        after, c1, volume_equivalent_radii(c1, r1, rim_um=rim_um) if other == "volume" else r1
     )
     checks["radius_definition"] = diagnostics.radius_definition_split(
         alt,

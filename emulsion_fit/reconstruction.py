@@ -473,3 +473,103 @@ def effective_sigma_um(psf_sigma_um, voxel_size_um):
     return np.sqrt(
         np.asarray(psf_sigma_um, float) ** 2 + np.asarray(voxel_size_um, float) ** 2 / 12
     )
+
+
+@numba.njit(parallel=True, cache=True)
+def _rim_sheet(obj, points, normals, dist1, rad1, dist2, rad2, k, thickness, origin, h):
+    """``obj += w``, the volume that contact lines rounded over ``k`` take from both droplets
+    of each face, drawn as a sheet of ``thickness`` in the face plane: w = w_normal t / thickness
+    with t(rho) = sum over the two droplets of (k / 4) (1 - |sqrt(rho^2 + d^2) - R| / k)^2_+,
+    d the distance of the droplet's centre from the plane (see ``packing.rim_volumes``).
+    Parallel over z planes; faces are added in index order within each."""
+    nz, ny, nx = obj.shape
+    half_t = thickness / 2
+    reach = np.empty(points.shape[0])
+    for i in range(points.shape[0]):
+        # t > 0 only where the sphere lies within k of its surface
+        q = max((rad1[i] + k) ** 2 - dist1[i] ** 2, (rad2[i] + k) ** 2 - dist2[i] ** 2, 0.0)
+        reach[i] = math.sqrt(q) + half_t + 2 * (h[0] + h[1] + h[2])
+    lo, hi = _cell_ranges(points, reach, np.zeros(3), origin, h, (nz, ny, nx))
+    for iz in numba.prange(nz):
+        for i in range(points.shape[0]):
+            if iz < lo[i, 0] or iz >= hi[i, 0]:
+                continue
+            n0, n1, n2 = normals[i, 0], normals[i, 1], normals[i, 2]
+            wn = abs(n0) * h[0] + abs(n1) * h[1] + abs(n2) * h[2]
+            dz = origin[0] + (iz + 0.5) * h[0] - points[i, 0]
+            for iy in range(lo[i, 1], hi[i, 1]):
+                dy = origin[1] + (iy + 0.5) * h[1] - points[i, 1]
+                for ix in range(lo[i, 2], hi[i, 2]):
+                    dx = origin[2] + (ix + 0.5) * h[2] - points[i, 2]
+                    s = dz * n0 + dy * n1 + dx * n2
+                    # overlap of the cell's extent along n with the sheet, as for the facets
+                    a_lo = max(s - wn / 2, -half_t)
+                    a_hi = min(s + wn / 2, half_t)
+                    if a_hi <= a_lo:
+                        continue
+                    rho2 = dz * dz + dy * dy + dx * dx - s * s
+                    t = 0.0
+                    u = 1.0 - abs(math.sqrt(rho2 + dist1[i] ** 2) - rad1[i]) / k
+                    if u > 0:
+                        t += 0.25 * k * u * u
+                    u = 1.0 - abs(math.sqrt(rho2 + dist2[i] ** 2) - rad2[i]) / k
+                    if u > 0:
+                        t += 0.25 * k * u * u
+                    if t > 0:
+                        obj[iz, iy, ix] += np.float32((a_hi - a_lo) / wn * t / thickness)
+
+
+def render_rim(shape, voxel_size_um, psf_sigma_um, centres_um, radii_um, pairs, rounding_um):
+    """Image model (float32, droplet occupancy >= 0) of what contact lines rounded over
+    ``rounding_um`` take from the sphere union.
+
+    Where a droplet's face meets its free surface the union has a sharp crease. A droplet whose
+    surface leaves the flat film smoothly (the smooth maximum of its distances to the sphere
+    and to the plane, over a width k) lacks a band of depth <= k / 4 about the contact line, as
+    wide as k R / r_c on the plane's side and on the sphere's: a volume of pi k^2 R / 3 per
+    droplet and face, whatever the face's size (``packing.rim_volumes``). At the blur's scale
+    that band is a sheet in the face plane, drawn here and blurred like the facets. Subtract it
+    (times the droplet contrast) from the sphere model.
+
+    Parameters
+    ----------
+    shape, voxel_size_um, psf_sigma_um
+        As for :func:`render_image_model`.
+    centres_um : ndarray, shape (N, 3)
+    radii_um : ndarray, shape (N,)
+    pairs : ndarray, shape (P, 2), int
+        The overlapping pairs (faces).
+    rounding_um : float
+        Width k of the rounding (um).
+    """
+    from .synth import contact_geometry
+
+    h, pad_vox, fine_shape, origin = _fine_grid(shape, voxel_size_um, psf_sigma_um, 2)
+    obj = np.zeros(fine_shape, np.float32)
+    pairs = np.asarray(pairs, int).reshape(-1, 2)
+    if len(pairs) and rounding_um > 0:
+        c1, c2 = centres_um[pairs[:, 0]], centres_um[pairs[:, 1]]
+        r1, r2 = radii_um[pairs[:, 0]], radii_um[pairs[:, 1]]
+        points, normals, _ = contact_geometry(c1, c2, r1, r2)
+        d = np.linalg.norm(c2 - c1, axis=1)
+        d1 = (d**2 + r1**2 - r2**2) / (2 * d)
+        # two fine cells: every cell the sheet crosses gets its share along the normal
+        thickness = 2 * float(np.max(h))
+        _rim_sheet(
+            obj,
+            np.ascontiguousarray(points),
+            np.ascontiguousarray(normals),
+            d1,
+            np.ascontiguousarray(r1, float),
+            d - d1,
+            np.ascontiguousarray(r2, float),
+            float(rounding_um),
+            thickness,
+            origin,
+            h,
+        )
+    obj = _blur_and_bin(obj, np.asarray(psf_sigma_um, float) / h, 2)
+    pz, py, px = pad_vox
+    return np.ascontiguousarray(
+        obj[pz : pz + shape[0], py : py + shape[1], px : px + shape[2]], dtype=np.float32
+    )

@@ -417,3 +417,35 @@ def test_dim_facets_are_calibrated_from_fainter_shapes_first():
     assert cal["facet_start_min_significance"] == 10.0
     assert cal["facet"]["sheet_grey_um"] == pytest.approx((140.0 - 90.0) * 0.4, rel=0.15)
     assert "facet_calibration_missing" not in {w["code"] for w in r.warnings}
+
+
+def test_rim_estimated_only_where_the_contact_lines_are_rounded():
+    """The phantom's volume-conserving droplets have their face edges rounded over 0.15 um;
+    its truncated spheres have sharp creases. Measured from the true free-surface spheres, the
+    rounding is estimated (measured: 0.147 +- 0.006 um) and modelled on the first, and not
+    modelled on the second; the areas read 0.97 of the truth on both (0.94 on the rounded
+    pairs with sharp creases assumed: these facets are large, the rim costs small ones most)."""
+    from emulsion_fit.pipeline import _measure
+
+    results = {}
+    for shape in ("truncated_spheres", "volume_conserving"):
+        stack, c, r, truth = _pairs_stack(shape=shape)
+        rim = {"mode": "auto", "k_um": 0.0}
+        con, _levels, _model = _measure(
+            stack,
+            c,
+            r,
+            np.ones(stack.shape, np.uint8),
+            noise=5.0,
+            facet_grey=205.0,
+            facet_thickness_um=0.3 * GAUSS_FWHM_INTEGRAL,
+            rim=rim,
+        )
+        ratio = np.median(con.area_mea_um2 / truth["area_true_um2"][_truth_index(con, truth)])
+        results[shape] = (rim, ratio)
+    sharp, rounded = results["truncated_spheres"], results["volume_conserving"]
+    assert not sharp[0]["applied"]
+    assert rounded[0]["applied"]
+    assert rounded[0]["k_um"] == pytest.approx(0.15, rel=0.25)
+    assert sharp[1] == pytest.approx(1.0, abs=0.06)
+    assert rounded[1] == pytest.approx(1.0, abs=0.06)

@@ -155,3 +155,102 @@ def test_synth_draws_inflated_spheres_and_plants_with_the_undeformed_radii():
         d = np.linalg.norm(c[1] - c[0])
         assert truth["xi_um"][0] == pytest.approx((r.sum() - d) / 2, rel=1e-12)
         assert np.all(np.abs(truth["volume_ratio"] - 1) < 1e-6) == inflated
+
+
+def _smooth_max(a, b, k):
+    h = np.clip((k - np.abs(a - b)) / k, 0, None)
+    return np.maximum(a, b) + 0.25 * h * h * k
+
+
+def _rounded_face_loss(R, h, k):
+    """Volume between a sphere cut by a plane at h from its centre and the same droplet with
+    the crease rounded by the smooth maximum over k: axisymmetric quadrature of the shapes."""
+    rho = np.linspace(0, np.sqrt((R + k) ** 2 - h**2) + 0.05, 1500)
+    z = np.linspace(-0.6, 0.0, 6001)
+    P, Z = np.meshgrid(rho, z, indexing="ij")
+    s = np.sqrt(P**2 + (Z + h) ** 2) - R
+    lost = (s < 0) & (Z < 0) & ~(_smooth_max(s, Z, k) < 0)
+    return np.trapezoid(2 * np.pi * rho * lost.sum(axis=1) * (z[1] - z[0]), rho)
+
+
+@pytest.mark.parametrize(
+    "R1, R2, d, k",
+    [(3.0, 3.0, 5.9, 0.15), (3.0, 2.5, 5.2, 0.15), (3.4, 3.4, 6.76, 0.1), (2.0, 2.2, 4.1, 0.3)],
+)
+def test_rim_volume_is_what_a_rounded_crease_takes_and_the_render_holds_it(R1, R2, d, k):
+    """The closed form of ``rim_volumes`` (a sheet t(rho) linear in the distances) against a
+    quadrature of the smooth-maximum shapes themselves, for overlaps below and above k:
+    measured within 1.5 % at k = 0.1-0.15 um and 4 % at k = 0.3 um on R = 2 um. The blurred
+    render conserves that volume (0.2 %)."""
+    from emulsion_fit.packing import rim_volumes
+    from emulsion_fit.reconstruction import render_rim
+
+    centres = np.array([[6.0, 7.0, 7.0], [6.0, 7.0, 7.0 + d]])
+    radii = np.array([R1, R2])
+    h1 = (d * d + R1 * R1 - R2 * R2) / (2 * d)
+    got = rim_volumes(centres, radii, k)
+    np.testing.assert_allclose(
+        got, [_rounded_face_loss(R1, h1, k), _rounded_face_loss(R2, d - h1, k)], rtol=0.05
+    )
+    vox = (0.25, 0.2, 0.2)
+    image = render_rim((56, 70, 70), vox, (0.5, 0.18, 0.18), centres, radii, [[0, 1]], k)
+    assert float(image.sum(dtype=np.float64)) * np.prod(vox) == pytest.approx(got.sum(), rel=0.01)
+
+
+def test_rim_model_explains_the_phantoms_rounded_contact_line():
+    """The phantom rounds its droplets' face edges by the smooth maximum (edge_rounding_um).
+    The image of a rounded pair less that of the sharp one, each against its own free-surface
+    spheres, is the dark band the rim model draws: measured, the model takes 96-98 % of its
+    squared norm away and holds its volume to 1-3 % (xi = 0.05 and 0.3 um)."""
+    from emulsion_fit import phantom as P
+    from emulsion_fit.reconstruction import render_rim
+
+    n = np.array([0.3, 0.5, 0.81])
+    n /= np.linalg.norm(n)
+    mid = np.array([7.0, 7.0, 7.0])
+    for R, xi in ((3.0, 0.05), (3.4, 0.3)):
+        centres = [(mid - (R - xi) * n).tolist(), (mid + (R - xi) * n).tolist()]
+        diff = {}
+        for k in (0.0, 0.15):
+            img, truth, _ = P.render_intensity(
+                box_length_um=14.0,
+                centres_um=centres,
+                radii_um=[R, 1.05 * R],
+                shape="volume_conserving",
+                area_prefactor=1.0,
+                area_exponent=1.0,
+                area_scatter=0.0,
+                facet_grey=95.0,  # no facet: the droplets alone
+                edge_rounding_um=k,
+                noise=False,
+            )
+            at = truth["attrs"]
+            vox, psf = at["voxel_size_um"], at["psf_sigma_um"]
+            c = np.asarray(truth["centres_um"], float) + 0.5 * np.asarray(vox)
+            rp = np.asarray(truth["sphere_radii_um"], float)
+            contrast = at["droplet_grey"] - at["background_grey"]
+            spheres = render_image_model(
+                img.shape, vox, psf, c, rp, at["background_grey"], at["droplet_grey"]
+            )
+            diff[k] = img.astype(np.float64) - spheres
+            if k:
+                band = -contrast * render_rim(img.shape, vox, psf, c, rp, [[0, 1]], k)
+        D = diff[0.15] - diff[0.0]
+        assert np.sum((D - band) ** 2) < 0.1 * np.sum(D**2), (R, xi)
+        assert band.sum() == pytest.approx(D.sum(), rel=0.05), (R, xi)
+
+
+def test_volume_radius_with_the_rim_recovers_the_phantoms_undeformed_radii():
+    """With the phantom's own rounding (0.15 um) taken off the truncated spheres, the volume
+    radius comes within 2 nm of the undeformed one: measured median |R_vol - R| 5.0 nm with
+    sharp creases, 1.8 nm with the rim (R' - R: 22 nm)."""
+    from emulsion_fit.packing import volume_equivalent_radii
+    from emulsion_fit.phantom import render_phantom
+
+    _, truth, _ = render_phantom(box_length_um=20.0, seed=4, noise=False, supersample=1)
+    c, R, Rp = truth["centres_um"], truth["radii_um"], truth["sphere_radii_um"]
+    whole = truth["whole_in_render_grid"]
+    k = truth["attrs"]["edge_rounding_um"]
+    sharp = np.median(np.abs(volume_equivalent_radii(c, Rp) - R)[whole])
+    rounded = np.median(np.abs(volume_equivalent_radii(c, Rp, rim_um=k) - R)[whole])
+    assert rounded < 0.5 * sharp
