@@ -484,10 +484,11 @@ def build_parser():
     f.add_argument(
         "--rim",
         choices=["auto", "off"],
-        default="auto",
+        default="off",
         help="contact lines rounded where the film meets the free surface (a darker band "
-        "about each face): auto (default) estimates the rounding width from the image and "
-        "models it if it is there; off: sharp creases, as the sphere union has",
+        "about each face): auto estimates the rounding width from the image and models it "
+        "if it is there; off (default): sharp creases, as the sphere union has. auto "
+        "mends b on faint facets but reads a film as a rim (docs/emulsion_fit.md)",
     )
     f.add_argument(
         "--area-estimator",

@@ -60,7 +60,8 @@ DEFAULT_OPTIONS = dict(
     polish_iterations=3,
     facet_rounds=1,
     correct_radius_bias=True,
-    rim="auto",
+    # off by default: on film stacks the rim takes the film's darkness (docs/emulsion_fit.md)
+    rim="off",
 )
 
 
