@@ -104,6 +104,13 @@ def _union_occupancy(occ, owner, centres, radii, origin, h):
                     occ[iz, iy, ix] = max(occ[iz, iy, ix], inside / (m * m * m))
 
 
+@numba.njit(cache=True)
+def _sheet_fraction(s, wn, half_t):
+    """Fraction of a cell centred at s along a normal (extent wn along it) inside the sheet
+    |s| < half_t."""
+    return max(min(s + wn / 2, half_t) - max(s - wn / 2, -half_t), 0.0) / wn
+
+
 @numba.njit(parallel=True, cache=True)
 def _facet_weights(obj, scale, points, normals, facet_radii, thickness, origin, h, sums, shape):
     """Partial-volume weight w of thin discs (centre p, unit normal n, radius r_f, thickness
@@ -148,12 +155,9 @@ def _facet_weights(obj, scale, points, normals, facet_radii, thickness, origin, 
                 for ix in range(ix_lo, ix_hi):
                     dx = origin[2] + (ix + 0.5) * h[2] - points[i, 2]
                     s = dz * n0 + dy * n1 + dx * n2
-                    # overlap of the voxel's extent [s - wn/2, s + wn/2] along n with the slab
-                    a_lo = max(s - wn / 2, -half_t)
-                    a_hi = min(s + wn / 2, half_t)
-                    if a_hi <= a_lo:
+                    w_normal = _sheet_fraction(s, wn, half_t)
+                    if w_normal <= 0:
                         continue
-                    w_normal = (a_hi - a_lo) / wn
                     qz, qy, qx = dz - s * n0, dy - s * n1, dx - s * n2
                     rho = np.sqrt(qz * qz + qy * qy + qx * qx)
                     if rho > 1e-12:
@@ -502,10 +506,8 @@ def _rim_sheet(obj, points, normals, dist1, rad1, dist2, rad2, k, thickness, ori
                 for ix in range(lo[i, 2], hi[i, 2]):
                     dx = origin[2] + (ix + 0.5) * h[2] - points[i, 2]
                     s = dz * n0 + dy * n1 + dx * n2
-                    # overlap of the cell's extent along n with the sheet, as for the facets
-                    a_lo = max(s - wn / 2, -half_t)
-                    a_hi = min(s + wn / 2, half_t)
-                    if a_hi <= a_lo:
+                    w_normal = _sheet_fraction(s, wn, half_t)
+                    if w_normal <= 0:
                         continue
                     rho2 = dz * dz + dy * dy + dx * dx - s * s
                     t = 0.0
@@ -516,7 +518,7 @@ def _rim_sheet(obj, points, normals, dist1, rad1, dist2, rad2, k, thickness, ori
                     if u > 0:
                         t += 0.25 * k * u * u
                     if t > 0:
-                        obj[iz, iy, ix] += np.float32((a_hi - a_lo) / wn * t / thickness)
+                        obj[iz, iy, ix] += np.float32(w_normal * t / thickness)
 
 
 def render_rim(shape, voxel_size_um, psf_sigma_um, centres_um, radii_um, pairs, rounding_um):

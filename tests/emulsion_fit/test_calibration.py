@@ -268,7 +268,7 @@ def _pairs_stack(film=False, seed=3, offset_um=2.2, shape="truncated_spheres"):
     return stack, truth["centres_um"] + 0.5 * vox, radii, truth
 
 
-def _measure_pairs(stack, c, r, facet_grey, film=None):
+def _measure_pairs(stack, c, r, facet_grey, film=None, rim=None):
     from emulsion_fit.pipeline import _measure
 
     return _measure(
@@ -280,6 +280,7 @@ def _measure_pairs(stack, c, r, facet_grey, film=None):
         facet_grey=facet_grey,
         facet_thickness_um=0.3 * GAUSS_FWHM_INTEGRAL,
         film=film,
+        rim=rim,
     )
 
 
@@ -425,22 +426,11 @@ def test_rim_estimated_only_where_the_contact_lines_are_rounded():
     rounding is estimated (measured: 0.147 +- 0.006 um) and modelled on the first, and not
     modelled on the second; the areas read 0.97 of the truth on both (0.94 on the rounded
     pairs with sharp creases assumed: these facets are large, the rim costs small ones most)."""
-    from emulsion_fit.pipeline import _measure
-
     results = {}
     for shape in ("truncated_spheres", "volume_conserving"):
         stack, c, r, truth = _pairs_stack(shape=shape)
         rim = {"mode": "auto", "k_um": 0.0}
-        con, _levels, _model = _measure(
-            stack,
-            c,
-            r,
-            np.ones(stack.shape, np.uint8),
-            noise=5.0,
-            facet_grey=205.0,
-            facet_thickness_um=0.3 * GAUSS_FWHM_INTEGRAL,
-            rim=rim,
-        )
+        con, _levels, _model = _measure_pairs(stack, c, r, 205.0, rim=rim)
         ratio = np.median(con.area_mea_um2 / truth["area_true_um2"][_truth_index(con, truth)])
         results[shape] = (rim, ratio)
     sharp, rounded = results["truncated_spheres"], results["volume_conserving"]
