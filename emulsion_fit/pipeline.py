@@ -210,7 +210,7 @@ def _rim_step(stack, contacts, residual, unit, swell, noise):
     if use.sum() == 0:
         return 0.0, np.inf
     if use.sum() < 10:
-        # too few for a spread: the pooled projection and the noise-free solve's spread
+        # too few for a spread: the pooled projection and its noise error
         T = np.array([[t11[use].sum(), t12[use].sum()], [t12[use].sum(), t22[use].sum()]])
         beta = np.linalg.solve(T, [r1[use].sum(), r2[use].sum()])[0]
         return float(beta), float(noise * np.sqrt(np.linalg.inv(T)[0, 0]))
@@ -387,7 +387,6 @@ def _measure(
 
     rim = {"mode": "off", "k_um": 0.0} if rim is None else rim
     k = float(rim.get("k_um", 0.0))
-    rim_pairs = overlapping_pairs(centres, radii)[0]
     grid = (stack.shape, stack.voxel_size_um, stack.psf_sigma_um)
 
     def with_rim(k_um):
@@ -397,7 +396,10 @@ def _measure(
         return model + _rendered(
             renders,
             ("rim", float(k_um)) + key,
-            lambda: -contrast * render_rim(*grid, centres, radii, rim_pairs, k_um),
+            lambda: (
+                -contrast
+                * render_rim(*grid, centres, radii, overlapping_pairs(centres, radii)[0], k_um)
+            ),
         )
 
     def swell():
