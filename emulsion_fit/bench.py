@@ -259,6 +259,7 @@ def _check_values(r):
     psf_fit = r.calibration.get("psf_fit") or {}
     split = r.checks.get("orientation_split") or {}
     estimators = r.checks.get("estimator_split") or {}
+    rim = r.checks.get("rim_split") or {}
     return dict(
         psf_reduced_chi2=psf_fit.get("reduced_chi2"),
         facet_log_ratio_spread=facet.get("log_ratio_spread") if isinstance(facet, dict) else None,
@@ -267,6 +268,9 @@ def _check_values(r):
         orientation_split_difference=split.get("difference"),
         estimator_split_sigmas=estimators.get("sigmas"),
         estimator_split_difference=estimators.get("difference"),
+        rim_split_um=rim.get("k_um"),
+        rim_split_sigmas=rim.get("sigmas"),
+        rim_split_difference=rim.get("difference"),
         facet_median_significance=r.checks.get("facet_median_significance"),
         radius_definition_difference=(r.checks.get("radius_definition") or {}).get("difference"),
     )
@@ -332,6 +336,9 @@ ROBUSTNESS_COLUMNS = [
     "orientation_split_difference",
     "estimator_split_sigmas",
     "estimator_split_difference",
+    "rim_split_um",
+    "rim_split_sigmas",
+    "rim_split_difference",
     "facet_median_significance",
     "radius_definition_difference",
     "wall_time_s",

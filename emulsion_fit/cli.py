@@ -167,6 +167,16 @@ def format_report(law):
             f"[{est['ci_b_other'][0]:.3f}, {est['ci_b_other'][1]:.3f}] "
             f"({est['difference']:+.3f}, {est['sigmas']:.1f} sigma)"
         )
+    rim = r.get("checks", {}).get("rim_split")
+    if rim and rim["k_um"] > 0:
+        lines.append(
+            f"check: contact lines rounded over {rim['k_um']:.3f} +- {rim['se_um']:.3f} um; "
+            f"with the rounding modelled b would be {rim['b_other']:.3f} "
+            f"[{rim['ci_b_other'][0]:.3f}, {rim['ci_b_other'][1]:.3f}] "
+            f"({rim['difference']:+.3f}, {rim['sigmas']:.1f} sigma)"
+        )
+    elif rim and rim.get("k_upper_um") is not None:
+        lines.append(f"check: contact lines sharp (rounding < {rim['k_upper_um']:.3f} um)")
     significance = r.get("checks", {}).get("facet_median_significance")
     if significance is not None:
         lines.append(f"check: median facet significance A_mea / sigma = {significance:.1f}")

@@ -60,6 +60,7 @@ THRESHOLDS = dict(
     orientation_split_sigmas=3.0,
     facet_median_significance=3.0,
     estimator_split_sigmas=3.0,
+    rim_split_sigmas=3.0,
 )
 
 
@@ -223,15 +224,12 @@ def _fit_or_none(contacts, selected, fit_kw):
         return None
 
 
-def estimator_split(contacts_other, selected, fit, estimator, other, fit_kw):
-    """b with the areas of the ``other`` estimator on the same contacts, against ``fit``.
-
-    Returns a dict (``estimator``, ``other``, ``b_other``, ``a_other``, ``ci_b_other``,
-    ``difference`` = b_other - b, ``sigmas``: the difference over both intervals' standard
-    errors in quadrature) or None when the other fit fails. The two share their contacts
-    and A_cal, so treating their errors as independent overstates the difference's error:
-    the check is conservative.
-    """
+def _reading_split(contacts_other, selected, fit, fit_kw):
+    """b and a from another reading of the same contacts' areas (or radii), against ``fit``:
+    ``b_other``, ``a_other``, ``ci_b_other``, ``difference`` = b_other - b and ``sigmas``,
+    the difference over both intervals' standard errors in quadrature; None when the other
+    fit fails. The two share their contacts, so treating their errors as independent
+    overstates the difference's error: the check is conservative."""
     from scipy.stats import norm
 
     f = _fit_or_none(contacts_other, selected, fit_kw)
@@ -241,14 +239,38 @@ def estimator_split(contacts_other, selected, fit, estimator, other, fit_kw):
     se = [(ci[1] - ci[0]) / (2 * z) for ci in (fit.ci_area_exponent, f.ci_area_exponent)]
     difference = float(f.area_exponent - fit.area_exponent)
     return dict(
-        estimator=estimator,
-        other=other,
         b_other=f.area_exponent,
         a_other=f.area_prefactor,
         ci_b_other=list(f.ci_area_exponent),
         difference=difference,
         sigmas=float(abs(difference) / max(np.hypot(*se), 1e-12)),
     )
+
+
+def estimator_split(contacts_other, selected, fit, estimator, other, fit_kw):
+    """b with the areas of the ``other`` estimator on the same contacts, against ``fit``.
+
+    Returns the dict of :func:`_reading_split` with ``estimator`` and ``other``, or None.
+    """
+    out = _reading_split(contacts_other, selected, fit, fit_kw)
+    return None if out is None else dict(out, estimator=estimator, other=other)
+
+
+def rim_split(contacts_rounded, selected, fit, rim, fit_kw):
+    """b with the rounding of the contact lines that the image shows modelled, against
+    ``fit``, whose model has the sphere union's sharp creases.
+
+    ``rim`` is the record of the rounding estimated on the fit's droplets (``k_um``,
+    ``se_um``); ``contacts_rounded`` holds the same contacts' areas measured with that rim in
+    the model (and their volume radii less its volume). The rim's missing band reads as
+    negative facet area of about the same size on small facets as on large ones, so a
+    rounding the model lacks lowers b. Returns the dict of :func:`_reading_split` with
+    ``k_um`` and ``se_um``, or None.
+    """
+    out = _reading_split(contacts_rounded, selected, fit, fit_kw)
+    if out is None:
+        return None
+    return dict(out, k_um=float(rim["k_um"]), se_um=float(rim.get("se_um", np.nan)))
 
 
 def radius_definition_split(contacts_other, selected_other, fit, definition, fit_kw):
@@ -273,7 +295,7 @@ def radius_definition_split(contacts_other, selected_other, fit, definition, fit
 
 
 #: the checks whose disagreement, when they warn, is a systematic error of b
-SYSTEMATIC_SPLITS = ("orientation_split", "estimator_split")
+SYSTEMATIC_SPLITS = ("orientation_split", "estimator_split", "rim_split")
 
 
 def interval_with_systematic(fit, checks, warnings):
@@ -295,7 +317,7 @@ def interval_with_systematic(fit, checks, warnings):
 
 
 def result_warnings(checks, thresholds=THRESHOLDS):
-    """Warnings from the residual, facet-significance and orientation checks."""
+    """Warnings from the residual, facet-significance, estimator, rim and orientation checks."""
     out = []
     significance = checks.get("facet_median_significance")
     if significance is not None and significance < thresholds["facet_median_significance"]:
@@ -324,6 +346,17 @@ def result_warnings(checks, thresholds=THRESHOLDS):
             f"{est['estimator']} one ({est['b_other'] - est['difference']:.3f}) on the same "
             f"contacts differ by {est['sigmas']:.1f} sigma: the facets are not the discs the "
             "matched filter assumes (graded, curved, a film around them); b is biased",
+        )
+    rim = checks.get("rim_split")
+    if rim is not None and rim["sigmas"] > thresholds["rim_split_sigmas"]:
+        _warn(
+            out,
+            "rim_split",
+            f"the contact lines look rounded over {rim['k_um']:.3f} um (or a film darkens the "
+            f"faces' edges), which the model's sharp creases read as missing facet area: with "
+            f"the rounding modelled b is {rim['b_other']:.3f} ({rim['difference']:+.3f}, "
+            f"{rim['sigmas']:.1f} sigma); b is biased (--rim auto models it, if the stack has "
+            "no film)",
         )
     split = checks.get("orientation_split")
     if split is not None and split["sigmas"] > thresholds["orientation_split_sigmas"]:

@@ -627,11 +627,45 @@ def _calibrate_facets(
     return droplet + cal.sheet_grey_um / thickness
 
 
+def _rim_check(stack, centres, radii, weight, measure, contacts, selected, fit, radius, fit_kw):
+    """The rounding of the contact lines that the image shows, measured on the final droplets
+    and left out of the law, and b with it modelled (:func:`diagnostics.rim_split`).
+
+    ``measure`` holds ``_measure``'s keywords (its ``rim`` is replaced); ``contacts``,
+    ``selected`` and ``fit`` are the law's, with the ``radius`` definition it used. Returns
+    the split, or ``k_um`` = 0 and ``k_upper_um`` when no rounding is seen.
+    """
+    rim = {"mode": "auto", "k_um": 0.0}
+    areas, _, _ = _measure(stack, centres, radii, weight, **dict(measure, rim=rim))
+    if not rim["applied"]:
+        return dict(k_um=0.0, k_upper_um=rim.get("k_upper_um"), difference=0.0, sigmas=0.0)
+    rounded = dataclasses.replace(
+        contacts, area_mea_um2=areas.area_mea_um2, area_sigma_um2=areas.area_sigma_um2
+    )
+    if radius == "volume":
+        rounded = _overlap_with_radii(
+            rounded, centres, volume_equivalent_radii(centres, radii, rim_um=rim["k_um"])
+        )
+    return diagnostics.rim_split(rounded, selected, fit, rim, fit_kw)
+
+
 def _model_checks(
-    stack, contacts, selected, image_model, weight, centres, radii, calibration, fit_kw, split
+    stack,
+    contacts,
+    selected,
+    image_model,
+    weight,
+    centres,
+    radii,
+    calibration,
+    fit_kw,
+    split,
+    rim_check=None,
 ):
-    """The numbers of ``diagnostics`` and the warnings they raise (``split``: the other area
-    estimator's law, :func:`diagnostics.estimator_split`)."""
+    """The numbers of ``diagnostics`` and the warnings they raise (``fit_kw``: the checks'
+    fit keywords; ``split``: the other area estimator's law, :func:`diagnostics.estimator_split`;
+    ``rim_check``: the law with the contact lines' rounding modelled,
+    :func:`diagnostics.rim_split`)."""
     from .calibration import NoiseModel
     from .contacts import facet_cylinder_mask
 
@@ -644,11 +678,10 @@ def _model_checks(
         contact_residual_ratio=diagnostics.contact_residual_ratio(
             stack, image_model, noise, weight.astype(bool), cylinders, inner
         ),
-        orientation_split=diagnostics.orientation_split(
-            contacts, selected, dict(fit_kw, n_bootstrap=min(fit_kw["n_bootstrap"], 300))
-        ),
+        orientation_split=diagnostics.orientation_split(contacts, selected, fit_kw),
         facet_median_significance=float(np.median(contacts.significance[selected])),
         estimator_split=split,
+        rim_split=rim_check,
     )
     warnings = diagnostics.calibration_warnings(calibration) + diagnostics.result_warnings(checks)
     return checks, warnings
@@ -805,16 +838,14 @@ def fit_stack(stack, progress=True, **options):
     t = time.perf_counter()
     # the detected droplets measured with the same imaging calibration (paper, Fig. 2 inset)
     w0 = weight_map(stack, levels)
-    before, _lv, _m = _measure(
-        stack,
-        c0,
-        r0,
-        w0,
+    # the measurements after the final one hold its calibration: the rim's width stays
+    final = dict(
+        {k: v for k, v in measure.items() if k != "film_mode"},
         facet_grey=facet_grey,
         film={"mode": opt["film"]},
         rim=dict(calibration["rim"], mode="off"),
-        **{k: v for k, v in measure.items() if k != "film_mode"},
     )
+    before, _lv, _m = _measure(stack, c0, r0, w0, **final)
     rim_um = calibration["rim"]["k_um"]
     if opt["radius_definition"] == "volume":
         after = _overlap_with_radii(after, c1, volume_equivalent_radii(c1, r1, rim_um=rim_um))
@@ -871,6 +902,8 @@ def fit_stack(stack, progress=True, **options):
         **fit_kw,
     )
     t = time.perf_counter()
+    # the checks' fits need no more bootstrap samples than their thresholds resolve
+    check_kw = dict(fit_kw, n_bootstrap=min(fit_kw["n_bootstrap"], 300))
     # the other area estimator on the same droplets and contacts (a model check)
     other_estimator = "integral" if opt["area_estimator"] == "matched" else "matched"
     areas_other, _, _ = _measure(
@@ -878,13 +911,7 @@ def fit_stack(stack, progress=True, **options):
         c1,
         r1,
         res.weight,
-        facet_grey=facet_grey,
-        film={"mode": opt["film"]},
-        rim=dict(calibration["rim"], mode="off"),
-        **dict(
-            {k: v for k, v in measure.items() if k != "film_mode"},
-            matched_rounds=2 if other_estimator == "matched" else 0,
-        ),
+        **dict(final, matched_rounds=2 if other_estimator == "matched" else 0),
     )
     split = diagnostics.estimator_split(
         dataclasses.replace(
@@ -894,10 +921,34 @@ def fit_stack(stack, progress=True, **options):
         fit_after,
         opt["area_estimator"],
         other_estimator,
-        dict(fit_kw, n_bootstrap=min(fit_kw["n_bootstrap"], 300)),
+        check_kw,
     )
+    rim_check = None
+    if opt["rim"] == "off":
+        rim_check = _rim_check(
+            stack,
+            c1,
+            r1,
+            res.weight,
+            final,
+            after,
+            sel_after,
+            fit_after,
+            opt["radius_definition"],
+            check_kw,
+        )
     checks, warnings = _model_checks(
-        stack, after, sel_after, image_model, res.weight, c1, r1, calibration, fit_kw, split
+        stack,
+        after,
+        sel_after,
+        image_model,
+        res.weight,
+        c1,
+        r1,
+        calibration,
+        check_kw,
+        split,
+        rim_check,
     )
     systematic = diagnostics.interval_with_systematic(fit_after, checks, warnings)
     if systematic is not None:
@@ -909,11 +960,7 @@ def fit_stack(stack, progress=True, **options):
         after, c1, volume_equivalent_radii(c1, r1, rim_um=rim_um) if other == "volume" else r1
     )
     checks["radius_definition"] = diagnostics.radius_definition_split(
-        alt,
-        _select(alt, opt, stable_pair),
-        fit_after,
-        opt["radius_definition"],
-        dict(fit_kw, n_bootstrap=min(fit_kw["n_bootstrap"], 300)),
+        alt, _select(alt, opt, stable_pair), fit_after, opt["radius_definition"], check_kw
     )
     times["checks_s"] = time.perf_counter() - t
     fit_before = None

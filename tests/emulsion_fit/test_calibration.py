@@ -237,25 +237,27 @@ def test_droplet_model_alone_reads_no_facet(normal):
             assert abs(_area(stack, c, r, matched)) < 0.05
 
 
-def _pairs_stack(film=False, seed=3, offset_um=2.2, shape="truncated_spheres"):
-    """Eight pairs of droplets (R = 2.5 um, centres 2 ``offset_um`` apart: xi = 0.3 um) with
-    normals of every kind on a 2 x 2 x 2 lattice, rendered by the phantom with noise: enough
-    resolved facets to calibrate the sheet brightness, and to see a film. Returns the
-    free-surface spheres (R' for volume-conserving droplets)."""
+def _pairs_stack(film=False, seed=3, offset_um=2.2, shape="truncated_spheres", lattice=(2, 2, 2)):
+    """Pairs of droplets (R = 2.5 um, centres 2 ``offset_um`` apart: xi = 0.3 um; a pair
+    (low, high) draws each pair's offset uniformly between them) with normals of every kind
+    on a ``lattice`` 12 um apart, rendered by the phantom with noise: enough resolved facets
+    to calibrate the sheet brightness, and to see a film. Returns the free-surface spheres
+    (R' for volume-conserving droplets)."""
     from emulsion_fit.phantom import render_phantom
 
     rng = np.random.default_rng(seed)
     centres = []
-    for corner in np.ndindex(2, 2, 2):
+    for corner in np.ndindex(*lattice):
         n = rng.normal(size=3)
         n /= np.linalg.norm(n)
         mid = 6.5 + 12.0 * np.asarray(corner, float) + rng.uniform(-0.3, 0.3, 3)
-        centres += [mid - offset_um * n, mid + offset_um * n]
+        offset = offset_um if np.isscalar(offset_um) else rng.uniform(*offset_um)
+        centres += [mid - offset * n, mid + offset * n]
     vox = np.array([0.3, 0.2, 0.2])
     stack, truth, _ = render_phantom(
         centres_um=np.array(centres),
         radii_um=np.full(len(centres), 2.5),
-        box_length_um=25.0,
+        box_length_um=12.0 * max(lattice) + 1.0,
         voxel_size_um=tuple(vox),
         psf_sigma_um=(0.5, 0.17, 0.17),
         shape=shape,
@@ -282,6 +284,29 @@ def _measure_pairs(stack, c, r, facet_grey, film=None, rim=None):
         film=film,
         rim=rim,
     )
+
+
+def _pairs_rim_check(shape):
+    """The pipeline's rim check on 36 pairs of droplets overlapping by xi = 0.04-0.46 um, the
+    law fitted with sharp creases from the true free-surface spheres: (fit, check)."""
+    from emulsion_fit.fit import fit_power_law
+    from emulsion_fit.pipeline import _measure, _rim_check
+
+    stack, c, r, _truth = _pairs_stack(shape=shape, offset_um=(2.0, 2.46), lattice=(4, 3, 3))
+    weight = np.ones(stack.shape, np.uint8)
+    kw = dict(
+        noise=5.0,
+        facet_grey=205.0,
+        facet_thickness_um=0.3 * GAUSS_FWHM_INTEGRAL,
+        film=None,
+        renders={},
+    )
+    con, _levels, _model = _measure(stack, c, r, weight, **kw)
+    sel = con.inside & (con.xi_um > 0.02)
+    fit = fit_power_law(
+        con.area_mea_um2[sel], con.area_cal_um2[sel], con.area_sigma_um2[sel], n_bootstrap=300
+    )
+    return fit, _rim_check(stack, c, r, weight, kw, con, sel, fit, "sphere", dict(n_bootstrap=300))
 
 
 @pytest.mark.parametrize(
@@ -439,3 +464,26 @@ def test_rim_estimated_only_where_the_contact_lines_are_rounded():
     assert rounded[0]["k_um"] == pytest.approx(0.15, rel=0.25)
     assert sharp[1] == pytest.approx(1.0, abs=0.06)
     assert rounded[1] == pytest.approx(1.0, abs=0.06)
+
+
+@pytest.mark.slow
+def test_rim_check_warns_where_the_contact_lines_are_rounded():
+    """Rounded contact lines (the phantom's volume-conserving droplets, 0.15 um) read as
+    missing facet area of the same size on small facets as on large ones, so b fitted with
+    the sharp creases of the sphere union falls; the rim check measures the rounding, b with
+    it modelled, and warns. On truncated spheres (sharp creases) it sees none and is silent.
+    Plant b = 0.85; measured: sharp 0.862 and no rim (k < 0.059 um); rounded 0.786, the rim
+    0.142 +- 0.007 um, b with it 0.867 (3.5 sigma)."""
+    from emulsion_fit.diagnostics import result_warnings
+
+    for shape, rounded in (("truncated_spheres", False), ("volume_conserving", True)):
+        fit, check = _pairs_rim_check(shape)
+        warned = {w["code"] for w in result_warnings(dict(rim_split=check))}
+        assert ("rim_split" in warned) == rounded
+        if rounded:
+            assert check["k_um"] == pytest.approx(0.15, rel=0.25)
+            assert fit.area_exponent < 0.80
+            assert check["b_other"] == pytest.approx(0.85, abs=0.03)
+        else:
+            assert check["k_um"] == 0.0
+            assert fit.area_exponent == pytest.approx(0.85, abs=0.03)
