@@ -114,3 +114,43 @@ def test_frozen_variance_solve_matches_scipy_least_squares():
         np.testing.assert_allclose(x, ref.x, rtol=0, atol=1e-7)
         if lo_b > 0.85:
             assert x[0] == lo_b
+
+
+def _contacts(area_mea, area_cal, sigma):
+    from types import SimpleNamespace
+
+    return SimpleNamespace(
+        area_mea_um2=area_mea,
+        area_cal_um2=area_cal,
+        area_sigma_um2=np.full_like(area_mea, sigma),
+        area_cal_sigma_um2=None,
+    )
+
+
+@pytest.mark.parametrize("offset_um2", [0.0, 0.05])
+def test_rim_split_sees_a_size_independent_area_deficit(offset_um2):
+    """An unmodelled rounded contact line takes the same area off every facet, so the sharp
+    model's b falls; the rim split compares it with the reading that has the area back and
+    warns when they differ by > 3 sigma, and only then (plant b = 0.80, 300 contacts; measured
+    with 0.05 um^2 taken off: b 0.656 against 0.810)."""
+    from emulsion_fit.diagnostics import result_warnings, rim_split
+
+    rng = np.random.default_rng(5)
+    # the plant's noise model: A_cal = a eps A_true^b, the scatter eps in the facet area
+    a_cal = np.exp(rng.normal(np.log(0.9), 0.5, 300))
+    a_true = (a_cal / (2.5 * np.exp(rng.normal(0.0, 0.08, 300)))) ** (1 / 0.8)
+    a_mea = a_true + rng.normal(0.0, 0.01, 300)
+    everyone = np.ones(300, bool)
+    kw = dict(n_bootstrap=300)
+    sharp = _contacts(a_mea - offset_um2, a_cal, 0.01)
+    fit = fit_power_law(sharp.area_mea_um2, a_cal, sharp.area_sigma_um2, **kw)
+    rim = {"k_um": 0.14 if offset_um2 else 0.0, "se_um": 0.002}
+    check = rim_split(_contacts(a_mea, a_cal, 0.01), everyone, fit, rim, kw)
+    warned = [w for w in result_warnings(dict(rim_split=check)) if w["code"] == "rim_split"]
+    assert check["b_other"] == pytest.approx(0.80, abs=0.03)
+    if offset_um2:
+        assert fit.area_exponent < 0.75
+        assert check["difference"] > 0.05 and check["sigmas"] > 3.0
+        assert len(warned) == 1 and "0.140 um" in warned[0]["message"]
+    else:
+        assert abs(check["difference"]) < 1e-12 and not warned
