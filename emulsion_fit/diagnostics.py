@@ -316,6 +316,31 @@ def interval_with_systematic(fit, checks, warnings):
     return [fit.area_exponent - total, fit.area_exponent + total], splits
 
 
+#: what each split's warning says, in the order the warnings are given: two readings of b
+#: that agree when the image model holds, apart by more than their threshold in sigmas
+_SPLIT_MESSAGES = {
+    "estimator_split": lambda est: (
+        f"b from the {est['other']} area estimator ({est['b_other']:.3f}) and from the "
+        f"{est['estimator']} one ({est['b_other'] - est['difference']:.3f}) on the same "
+        f"contacts differ by {est['sigmas']:.1f} sigma: the facets are not the discs the "
+        "matched filter assumes (graded, curved, a film around them); b is biased"
+    ),
+    "rim_split": lambda rim: (
+        f"the contact lines look rounded over {rim['k_um']:.3f} um (or a film darkens the "
+        f"faces' edges), which the model's sharp creases read as missing facet area: with "
+        f"the rounding modelled b is {rim['b_other']:.3f} ({rim['difference']:+.3f}, "
+        f"{rim['sigmas']:.1f} sigma); b is biased (--rim auto models it, if the stack has "
+        "no film)"
+    ),
+    "orientation_split": lambda split: (
+        f"b from facets facing z ({split['b_z']:.3f}, {split['n_z']} contacts) and facing "
+        f"the image plane ({split['b_plane']:.3f}, {split['n_plane']}) differ by "
+        f"{split['sigmas']:.1f} sigma: the imaging model is wrong along one axis, b is "
+        "biased by about half the difference"
+    ),
+}
+
+
 def result_warnings(checks, thresholds=THRESHOLDS):
     """Warnings from the residual, facet-significance, estimator, rim and orientation checks."""
     out = []
@@ -337,35 +362,8 @@ def result_warnings(checks, thresholds=THRESHOLDS):
             f"{ratio:.2f}x that inside droplets > {thresholds['contact_residual_ratio']}): "
             "facets are not the estimator's discs (graded, curved, a film around them)",
         )
-    est = checks.get("estimator_split")
-    if est is not None and est["sigmas"] > thresholds["estimator_split_sigmas"]:
-        _warn(
-            out,
-            "estimator_split",
-            f"b from the {est['other']} area estimator ({est['b_other']:.3f}) and from the "
-            f"{est['estimator']} one ({est['b_other'] - est['difference']:.3f}) on the same "
-            f"contacts differ by {est['sigmas']:.1f} sigma: the facets are not the discs the "
-            "matched filter assumes (graded, curved, a film around them); b is biased",
-        )
-    rim = checks.get("rim_split")
-    if rim is not None and rim["sigmas"] > thresholds["rim_split_sigmas"]:
-        _warn(
-            out,
-            "rim_split",
-            f"the contact lines look rounded over {rim['k_um']:.3f} um (or a film darkens the "
-            f"faces' edges), which the model's sharp creases read as missing facet area: with "
-            f"the rounding modelled b is {rim['b_other']:.3f} ({rim['difference']:+.3f}, "
-            f"{rim['sigmas']:.1f} sigma); b is biased (--rim auto models it, if the stack has "
-            "no film)",
-        )
-    split = checks.get("orientation_split")
-    if split is not None and split["sigmas"] > thresholds["orientation_split_sigmas"]:
-        _warn(
-            out,
-            "orientation_split",
-            f"b from facets facing z ({split['b_z']:.3f}, {split['n_z']} contacts) and facing "
-            f"the image plane ({split['b_plane']:.3f}, {split['n_plane']}) differ by "
-            f"{split['sigmas']:.1f} sigma: the imaging model is wrong along one axis, b is "
-            "biased by about half the difference",
-        )
+    for code, message in _SPLIT_MESSAGES.items():
+        split = checks.get(code)
+        if split is not None and split["sigmas"] > thresholds[f"{code}_sigmas"]:
+            _warn(out, code, message(split))
     return out
