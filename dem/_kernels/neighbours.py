@@ -345,7 +345,9 @@ def branch(x_i, x_j, shift):
 
 
 @njit(cache=True, parallel=True, error_model="numpy", fastmath=FAST)
-def build_near_list(position, radius, box_length, neighbours, margin, bounds, count, spring, reference):
+def build_near_list(
+    position, radius, box_length, neighbours, margin, bounds, count, spring, reference
+):
     """Move the entries within ``margin`` (m) of touching to the front of their rows.
 
     The near list is the neighbour list's first ``count[i]`` entries of each row i. The
@@ -355,14 +357,11 @@ def build_near_list(position, radius, box_length, neighbours, margin, bounds, co
     rebuilt only when a pair left out could have come within touch
     (:func:`~.integrate.advance`).
 
-    Each row is sorted by j, then split stably into its near and its far entries, with
-    their image codes and (frictional scenes; ``spring`` has no rows otherwise) springs:
-    the near entries come in increasing j whatever the margin and the history of builds,
-    so the forces are summed in one order and do not depend on either, and the rows stay
-    sorted for :func:`carry_springs`. The springs of the entries left out are zeroed (they
-    are not in contact and must not come back into contact with a history), and
-    ``reference`` takes the reduced positions x / L that the displacements are measured
-    from until the next build.
+    Each row is split stably into its near and its far entries, with their image codes and
+    (frictional scenes; ``spring`` has no rows otherwise) springs. The springs of the
+    entries left out are zeroed (they are not in contact and must not come back into
+    contact with a history), and ``reference`` takes the reduced positions x / L that the
+    displacements are measured from until the next build.
     """
     start, index, image = neighbours
     frictional = spring.shape[0] > 0
@@ -371,58 +370,39 @@ def build_near_list(position, radius, box_length, neighbours, margin, bounds, co
     for i in range(start.shape[0] - 1):
         longest = max(longest, start[i + 1] - start[i])
     for c in prange(bounds.shape[0] - 1):
-        row_j = np.empty(longest, np.uint32)
-        row_image = np.empty(longest, np.uint8)
-        row_spring = np.empty((longest, 3))
-        row_near = np.empty(longest, np.bool_)
+        far_j = np.empty(longest, np.uint32)
+        far_image = np.empty(longest, np.uint8)
         for i in range(bounds[c], bounds[c + 1]):
             u = np.uint64(i)
-            lo = start[i]
-            n = start[i + 1] - lo
-            # insertion sort by j: the row is two sorted runs (near, far) or a fresh build
-            for k in range(n):
-                j = index[lo + k]
-                code = image[lo + k]
-                s0 = s1 = s2 = 0.0
-                if frictional:
-                    s0, s1, s2 = spring[lo + k, 0], spring[lo + k, 1], spring[lo + k, 2]
-                q = k
-                while q > 0 and row_j[q - 1] > j:
-                    row_j[q] = row_j[q - 1]
-                    row_image[q] = row_image[q - 1]
-                    for a in range(3):
-                        row_spring[q, a] = row_spring[q - 1, a]
-                    q -= 1
-                row_j[q] = j
-                row_image[q] = code
-                row_spring[q, 0], row_spring[q, 1], row_spring[q, 2] = s0, s1, s2
             ri = radius[u]
-            m = 0
-            for k in range(n):
-                j = row_j[k]
-                code = row_image[k]
+            front = start[i]
+            n_far = 0
+            for k in range(start[i], start[i + 1]):
+                j = index[k]
+                code = image[k]
                 dx = branch(position[u, 0], position[j, 0], shifts[code, 0])
                 dy = branch(position[u, 1], position[j, 1], shifts[code, 1])
                 dz = branch(position[u, 2], position[j, 2], shifts[code, 2])
                 reach = ri + radius[j] + margin
-                near = dx * dx + dy * dy + dz * dz < reach * reach
-                row_near[k] = near
-                m += near
-            count[u] = m
-            front = lo
-            back = lo + m
-            for k in range(n):
-                if row_near[k]:
-                    to = front
+                if dx * dx + dy * dy + dz * dz < reach * reach:
+                    # front <= k: the near entries move forward in place
+                    index[front] = j
+                    image[front] = code
+                    if frictional:
+                        for a in range(3):
+                            spring[front, a] = spring[k, a]
                     front += 1
                 else:
-                    to = back
-                    back += 1
-                index[to] = row_j[k]
-                image[to] = row_image[k]
+                    far_j[n_far] = j
+                    far_image[n_far] = code
+                    n_far += 1
+            count[u] = front - start[i]
+            for q in range(n_far):
+                index[front + q] = far_j[q]
+                image[front + q] = far_image[q]
                 if frictional:
                     for a in range(3):
-                        spring[to, a] = row_spring[k, a] if row_near[k] else 0.0
+                        spring[front + q, a] = 0.0
             for a in range(3):
                 reference[u, a] = position[u, a] / box_length
 
@@ -451,22 +431,23 @@ def carry_springs(old_start, old_count, old_index, old_spring, new_start, new_in
     """Tangential springs of the new list, copied from the old one pair by pair.
 
     A contact keeps its history across a rebuild (pitfalls: lethe PR #642); pairs new to
-    the list start with a zero spring. Rows are sorted by j; of an old row only the first
-    ``old_count[i]`` entries (its near entries, the only ones with springs) are read.
+    the list start with a zero spring. Only the first ``old_count[i]`` entries of an old
+    row (its near entries, the only ones with springs) are searched, in any order: a few
+    per row.
     """
     n = new_start.shape[0] - 1
     spring = np.zeros((new_index.shape[0], 3))
     for i in range(n):
-        a = old_start[i]
-        a_end = old_start[i] + old_count[i]
+        lo = old_start[i]
+        hi = lo + old_count[i]
         for k in range(new_start[i], new_start[i + 1]):
             j = new_index[k]
-            while a < a_end and old_index[a] < j:
-                a += 1
-            if a < a_end and old_index[a] == j:
-                spring[k, 0] = old_spring[a, 0]
-                spring[k, 1] = old_spring[a, 1]
-                spring[k, 2] = old_spring[a, 2]
+            for a in range(lo, hi):
+                if old_index[a] == j:
+                    spring[k, 0] = old_spring[a, 0]
+                    spring[k, 1] = old_spring[a, 1]
+                    spring[k, 2] = old_spring[a, 2]
+                    break
     return spring
 
 
