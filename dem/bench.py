@@ -258,7 +258,6 @@ def _settle(name, law, r, density, position1, radius1, box1, threads, skin, tile
         "unbalanced_force_ratio": unbalanced,
         "walls": [],
         "rebuilds": [],
-        "near_rebuilds": [],
     }
 
 
@@ -269,12 +268,11 @@ def _timed_run(case, steps):
     engine = Engine(
         state, law, case["dt"], 0.0, case["skin"], case["threads"], compute_forces=False
     )
-    before, near_before = engine.n_rebuilds, engine.n_near_builds
+    before = engine.n_rebuilds
     start = time.perf_counter()
     engine.advance(steps)
     case["walls"].append(time.perf_counter() - start)
     case["rebuilds"].append(engine.n_rebuilds - before)
-    case["near_rebuilds"].append(engine.n_near_builds - near_before)
     arrays = [
         state.position,
         state.velocity,
@@ -289,9 +287,8 @@ def _timed_run(case, steps):
         arrays += [state.angular_velocity, state.torque, engine.torque_buffer, engine.inv_inertia]
     n = state.n_particles
     case["state_bytes"] = sum(a.nbytes for a in arrays) / n
-    case["list_bytes"] = engine.list_bytes / n
+    case["list_bytes"] = (sum(a.nbytes for a in engine._neighbours) + engine._spring.nbytes) / n
     case["entries"] = engine.neighbour_entries / n
-    case["near_entries"] = engine.near_entries / n
 
 
 def _entry(case, steps):
@@ -309,12 +306,10 @@ def _entry(case, steps):
         "contacts_per_particle": case["contacts_per_particle"],
         "tiles_per_side": case["tiles"],
         "neighbour_entries_per_particle": case["entries"],
-        "near_entries_per_particle": case["near_entries"],
         "phi": volume_fraction(settled.radius, settled.box_length),
         "time_step_s": case["dt"],
         "skin_m": case["skin"],
         "rebuilds": case["rebuilds"],
-        "near_list_builds": case["near_rebuilds"],
         "neighbour_list_build_s": case["build_s"],
         "unbalanced_force_ratio": case["unbalanced_force_ratio"],
         "particle_state_bytes_per_particle": case["state_bytes"],

@@ -1,11 +1,7 @@
-"""The engine: particle state, neighbour lists and the integration loop of one scene.
+"""The engine: particle state, neighbour list and the integration loop of one scene.
 
-Two lists: the half neighbour list (pairs within R_i + R_j + skin, rebuilt from cells when
-a pair left out could touch) and, drawn from it, the near list (pairs within R_i + R_j +
-``near_margin``, rebuilt from the neighbour list when one left out could touch), which the
-pair loops walk. A frictionless scene stores no tangential springs and integrates no
-rotations; the frictional path adds angular velocities, torques and one spring per
-neighbour entry.
+A frictionless scene stores no tangential springs and integrates no rotations; the
+frictional path adds angular velocities, torques and one spring per neighbour entry.
 """
 
 from __future__ import annotations
@@ -18,13 +14,7 @@ import numpy as np
 
 from ._kernels import forces as _forces
 from ._kernels.integrate import REBUILD, advance
-from ._kernels.neighbours import (
-    build_half_list,
-    build_near_list,
-    carry_springs,
-    shared_rows,
-    wrap_into_box,
-)
+from ._kernels.neighbours import build_half_list, carry_springs, shared_rows, wrap_into_box
 from .laws import ContactLaw
 
 # stand-ins for the rotational arrays of a frictionless scene, contiguous like the real
@@ -115,12 +105,6 @@ class Engine:
     compute_forces : bool
         Evaluate forces (with zero spring increment) at construction; off when the state
         comes from a checkpoint that carries its forces.
-    near_margin : float or None
-        Gap (m) within which a pair of the neighbour list enters the near list that the
-        pair loops walk; None: a tenth of the skin. Results do not depend on it (the near
-        list holds every contact, and the others add exact zeros); its cost does: a wider
-        margin puts more pairs apart into the loops, a narrower one rebuilds the near
-        list more often (docs/engine.md).
     """
 
     state: State
@@ -131,7 +115,6 @@ class Engine:
     threads: int = 0
     compute_forces: bool = True
     chunks: int = 0
-    near_margin: float | None = None
     n_rebuilds: int = field(default=0, init=False)
 
     def __post_init__(self):
@@ -150,26 +133,16 @@ class Engine:
         self.torque_buffer = np.zeros((self.chunks, n, 3)) if frictional else None
         self.inv_inertia = 1.0 / s.inertia if frictional else None
         # the kernels' bundles (see _kernels/forces.py): the half list (start, index,
-        # image), the same with the near entries' count per row, and the chunking (bounds,
-        # incoming_start, incoming)
+        # image) and the chunking (bounds, incoming_start, incoming)
         self._neighbours = (
             np.zeros(n + 1, np.int64),
             np.zeros(0, np.uint32),
             np.zeros(0, np.uint8),
         )
-        self._near = (self._neighbours[0], np.zeros(n, np.uint32), *self._neighbours[1:])
         self._spring = np.zeros((0, 3))
-        if self.near_margin is None:
-            self.near_margin = 0.1 * self.skin
-        if not 0.0 <= self.near_margin <= self.skin:
-            raise ValueError(f"near_margin {self.near_margin} m outside [0, skin = {self.skin} m]")
-        self._near_reference = np.empty((n, 3))
-        # (box length at the near list's last build, number of its builds)
-        self._near_build = np.zeros(2)
         if frictional and s.spring_pairs is not None and len(s.spring_pairs):
             start, index, order = _csr_from_pairs(s.spring_pairs, n)
             self._neighbours = (start, index, np.zeros(len(index), np.uint8))
-            self._near = (start, np.diff(start).astype(np.uint32), *self._neighbours[1:])
             self._spring = np.ascontiguousarray(s.spring[order], float)
         self.rebuild()
         if self.compute_forces:
@@ -188,9 +161,7 @@ class Engine:
         )
         if self.frictional:
             old_start, old_index, _ = self._neighbours
-            self._spring = carry_springs(
-                old_start, self._near[1], old_index, self._spring, start, index
-            )
+            self._spring = carry_springs(old_start, old_index, self._spring, start, index)
         self._neighbours = (start, index, image)
         bounds = balanced_bounds(start, self.chunks)
         if not np.array_equal(bounds, self.bounds):
@@ -204,20 +175,6 @@ class Engine:
         self._reference = s.position / s.box_length
         self._box_at_build = s.box_length
         self.n_rebuilds += 1
-        self._near = (start, np.zeros(s.n_particles, np.uint32), index, image)
-        build_near_list(
-            s.position,
-            s.radius,
-            s.box_length,
-            self._neighbours,
-            self.near_margin,
-            self.bounds,
-            self._near[1],
-            self._spring,
-            self._near_reference,
-        )
-        self._near_build[0] = s.box_length
-        self._near_build[1] += 1
 
     def evaluate_forces(self):
         """Forces (and torques) of the current positions, springs left as they are."""
@@ -229,7 +186,7 @@ class Engine:
                 s.angular_velocity,
                 s.radius,
                 s.box_length,
-                self._near,
+                self._neighbours,
                 self._spring,
                 0.0,
                 self.law.kernel_parameters,
@@ -244,7 +201,7 @@ class Engine:
                 s.position,
                 s.radius,
                 s.box_length,
-                self._near,
+                self._neighbours,
                 self.law.kernel_parameters,
                 self._chunking,
                 self.buffer,
@@ -283,14 +240,10 @@ class Engine:
                 self.time_step,
                 self.damping_rate,
                 self._neighbours,
-                self._near,
                 self._spring,
                 self._reference,
-                self._near_reference,
                 self._box_at_build,
-                self._near_build,
                 reach,
-                self.near_margin,
                 self.r_max,
                 law.kernel_parameters,
                 self._chunking,
@@ -322,21 +275,6 @@ class Engine:
     @property
     def neighbour_entries(self) -> int:
         return int(self._neighbours[1].shape[0])
-
-    @property
-    def near_entries(self) -> int:
-        return int(self._near[1].sum())
-
-    @property
-    def n_near_builds(self) -> int:
-        """Builds of the near list, those at every neighbour-list build included."""
-        return int(self._near_build[1])
-
-    @property
-    def list_bytes(self) -> int:
-        """Memory of the neighbour list, the near list and the springs (bytes)."""
-        arrays = (*self._neighbours, self._near[1], self._near_reference, self._spring)
-        return sum(a.nbytes for a in arrays)
 
 
 def balanced_bounds(start, chunks, entries_per_particle=1.0):

@@ -5,10 +5,8 @@ K = (2/3) k_n; emulsion: n from the law file; linear: n = 1), so one kernel serv
 with the exponent's special cases (1, 3/2) taken without a power at all and the general
 case by a tabulated power (vector_math.py).
 
-Arguments travel in three bundles: ``near`` = (start, count, index, image), the half
-neighbour list in CSR form with image codes (see ``neighbours.build_half_list``), whose
-first ``count[i]`` entries of row i are those within a small margin of touching, the near
-list (``neighbours.build_near_list``); ``law`` = (K, n, kind,
+Arguments travel in three bundles: ``neighbours`` = (start, index, image), the half list in
+CSR form with image codes (see ``neighbours.build_half_list``); ``law`` = (K, n, kind,
 shear prefactor, mu, power table), :attr:`dem.laws.ContactLaw.kernel_parameters`; ``chunking`` =
 (bounds, incoming_start, incoming), the chunk ranges and the rows they share
 (``neighbours.shared_rows``).
@@ -26,7 +24,7 @@ whenever a pair loop starts.
 import numpy as np
 from numba import njit, prange
 
-from .neighbours import branch, image_shifts
+from .neighbours import image_shifts
 from .vector_math import FAST, NO_TABLE, power_block
 
 LINEAR = 0
@@ -34,11 +32,10 @@ HERTZ = 1
 POWER = 2
 
 
-# Contacts are processed in blocks: a scalar pass over the near entries gathers them into
-# contiguous rows (structure of arrays), a branch-free pass over the block does the
-# arithmetic, which LLVM vectorises, and a scalar pass scatters the forces. The block fits
-# in the L1 cache. The few near entries not in contact run through the arithmetic with
-# zero force (and zero spring), which costs less than leaving them out.
+# Contacts are processed in blocks: a scalar pass over the neighbour entries gathers the
+# contacts of a block into contiguous rows (structure of arrays), a branch-free pass over
+# the block does the arithmetic, which LLVM vectorises, and a scalar pass scatters the
+# forces. The block fits in the L1 cache.
 BLOCK = 128
 # rows of the block array
 (
@@ -71,9 +68,6 @@ BLOCK = 128
 ) = range(26)
 FRICTIONLESS_ROWS = SCRATCH + 1
 FRICTIONAL_ROWS = AJ + 1
-# frictional blocks: 1.0 for a contact, 0.0 for a near entry apart (in the row of the power's
-# scratch, which the Hertz law of a frictional scene does not use)
-TOUCH = SCRATCH
 
 
 @njit(cache=True, error_model="numpy", fastmath=FAST)
@@ -90,9 +84,7 @@ def _normal_block(block, m, prefactor, power, kind, mantissa):
         ny[c] = dy[c] * inv_r
         nz[c] = dz[c] * inv_r
         rs = ri[c] + rj[c]
-        # a near entry not in contact gives zero: sqrt rounds the distance of a pair in
-        # contact to at most R_i + R_j, so its overlap is unchanged
-        overlap = max(0.5 * (rs - r), 0.0)
+        overlap = 0.5 * (rs - r)
         xi[c] = overlap
         root[c] = 2.0 * ri[c] * rj[c] / rs * overlap  # R xi, for now
     if kind == LINEAR:
@@ -111,8 +103,8 @@ def _normal_block(block, m, prefactor, power, kind, mantissa):
 
 @njit(cache=True, error_model="numpy", fastmath=FAST)
 def _tangential_block(block, m, shear_prefactor, friction, dt):
-    """Turn, increment and (for finite mu) cap the springs of a block, zero those of the
-    near entries not in contact; lever arms R - xi (see :func:`frictional_chunks`)."""
+    """Turn, increment and (for finite mu) cap the springs of a block; lever arms R - xi
+    (see :func:`frictional_chunks`)."""
     nx, ny, nz, fn, root = block[NX], block[NY], block[NZ], block[FN], block[ROOT]
     vx, vy, vz = block[VX], block[VY], block[VZ]
     wix, wiy, wiz, wjx, wjy, wjz = (
@@ -124,7 +116,7 @@ def _tangential_block(block, m, shear_prefactor, friction, dt):
         block[WJZ],
     )
     sx, sy, sz, ai, aj = block[SX], block[SY], block[SZ], block[AI], block[AJ]
-    ri, rj, xi, touch = block[RI], block[RJ], block[OVERLAP], block[TOUCH]
+    ri, rj, xi = block[RI], block[RJ], block[OVERLAP]
     for c in range(m):
         n0 = nx[c]
         n1 = ny[c]
@@ -153,12 +145,9 @@ def _tangential_block(block, m, shear_prefactor, friction, dt):
         # restore |s| after removing its normal part (pitfalls: LAMMPS PR #4244)
         g = np.sqrt(1.0 + sn * sn / max(a * a + b * b + d * d, 1e-300))
         k = shear_prefactor * root[c] * dt
-        # a pair that separated forgets its spring (the Coulomb cap would zero it only
-        # for finite mu)
-        t = touch[c]
-        sx[c] = (a * g + k * ux) * t
-        sy[c] = (b * g + k * uy) * t
-        sz[c] = (d * g + k * uz) * t
+        sx[c] = a * g + k * ux
+        sy[c] = b * g + k * uy
+        sz[c] = d * g + k * uz
     if friction < np.inf:
         # Coulomb (Eq. 4); with mu = inf the cap never binds and is not computed
         for c in range(m):
@@ -180,13 +169,30 @@ def _zero_rows(buf, lo, hi):
 
 
 @njit(cache=True, error_model="numpy", fastmath=FAST)
+def _branch(x_i, x_j, shift):
+    """x_i - x_j + shift, with the box shift (0 or +-L) taken off the coordinate near L.
+
+    That coordinate lies within a factor 2 of L, so subtracting L is exact (Sterbenz), and
+    the difference of the two small numbers that remain is good to eps |x_i - x_j|. Formed
+    as (x_i - x_j) + shift it would lose eps L: in a box of 10^3 diameters, 4e-13 R,
+    4e-4 of an overlap of 1e-9 R.
+    """
+    return (x_i + min(shift, 0.0)) - (x_j - max(shift, 0.0))
+
+
+@njit(cache=True, error_model="numpy", fastmath=FAST)
 def _stage_normal(block, slot, position, radius, shifts, i, ri, j, code, pair_i, pair_j):
     """Write the branch vector x_i - x_j (through the periodic image the neighbour list
     recorded) and both radii (R_i = ``ri``) of pair (i, j) into block column ``slot``;
-    True if touching."""
-    dx = branch(position[i, 0], position[j, 0], shifts[code, 0])
-    dy = branch(position[i, 1], position[j, 1], shifts[code, 1])
-    dz = branch(position[i, 2], position[j, 2], shifts[code, 2])
+    True if touching.
+
+    Every entry is written and only a contact kept, by the caller advancing its count with
+    the result: a third of the entries are not in contact, in no predictable pattern, and a
+    branch on it would be mispredicted as often.
+    """
+    dx = _branch(position[i, 0], position[j, 0], shifts[code, 0])
+    dy = _branch(position[i, 1], position[j, 1], shifts[code, 1])
+    dz = _branch(position[i, 2], position[j, 2], shifts[code, 2])
     rj = radius[j]
     block[DX, slot] = dx
     block[DY, slot] = dy
@@ -199,9 +205,9 @@ def _stage_normal(block, slot, position, radius, shifts, i, ri, j, code, pair_i,
 
 
 @njit(cache=True, parallel=True, error_model="numpy", fastmath=FAST)
-def frictionless_chunks(position, radius, box_length, near, law, chunking, buffer):
+def frictionless_chunks(position, radius, box_length, neighbours, law, chunking, buffer):
     """Pair forces of each chunk's rows into ``buffer[c]``; sum with :func:`reduce_chunks`."""
-    start, count, index, image = near
+    start, index, image = neighbours
     prefactor, kind, power = law[0], law[2], law[5]
     bounds = chunking[0]
     n_chunks = bounds.shape[0] - 1
@@ -218,13 +224,13 @@ def frictionless_chunks(position, radius, box_length, near, law, chunking, buffe
             # unsigned indices spare numba's negative-index wraparound on every access
             u = np.uint64(i)
             ri = radius[u]
-            for k in range(start[i], start[i] + count[u]):
+            for k in range(start[i], start[i + 1]):
                 e = np.uint64(k)
+                j = index[e]
                 slot = np.uint64(m)
-                _stage_normal(
-                    block, slot, position, radius, shifts, u, ri, index[e], image[e], pair_i, pair_j
+                m += _stage_normal(
+                    block, slot, position, radius, shifts, u, ri, j, image[e], pair_i, pair_j
                 )
-                m += 1
                 if m == BLOCK:
                     _normal_block(block, m, prefactor, power, kind, mantissa)
                     _scatter_normal(block, m, pair_i, pair_j, buf)
@@ -253,7 +259,7 @@ def frictional_chunks(
     angular_velocity,
     radius,
     box_length,
-    near,
+    neighbours,
     spring,
     dt,
     law,
@@ -270,10 +276,9 @@ def frictional_chunks(
     point over the step (paper Eq. 2 with 2 s = u), then capped at ``friction * F_n``
     (Eq. 4) and stored capped. The lever arms R_i - xi and R_j - xi put the contact point
     at the middle of the overlap, for both particles, so the angular momentum of the
-    packing is conserved exactly. A pair that separates forgets its spring (zeroed here
-    while it stays in the near list, by the near list's build when it leaves).
+    packing is conserved exactly. A pair that separates forgets its spring.
     """
-    start, count, index, image = near
+    start, index, image = neighbours
     prefactor, shear_prefactor, friction = law[0], law[3], law[4]
     bounds = chunking[0]
     n_chunks = bounds.shape[0] - 1
@@ -293,17 +298,19 @@ def frictional_chunks(
             # unsigned indices spare numba's negative-index wraparound on every access
             u = np.uint64(i)
             ri = radius[u]
-            for k in range(start[i], start[i] + count[u]):
+            for k in range(start[i], start[i + 1]):
                 e = np.uint64(k)
+                j = index[e]
                 slot = np.uint64(m)
                 touching = _stage_normal(
-                    block, slot, position, radius, shifts, u, ri, index[e], image[e], pair_i, pair_j
+                    block, slot, position, radius, shifts, u, ri, j, image[e], pair_i, pair_j
                 )
-                block[TOUCH, slot] = 1.0 if touching else 0.0
                 for a in range(3):
                     block[SX + a, slot] = spring[e, a]
+                    # a pair that separated forgets its spring; a contact's is rewritten
+                    spring[e, a] = 0.0
                 entry[slot] = e
-                m += 1
+                m += touching
                 if m == BLOCK:
                     _gather_motion(block, m, pair_i, pair_j, velocity, angular_velocity)
                     _frictional_block(block, m, prefactor, shear_prefactor, friction, dt, mantissa)
@@ -317,7 +324,12 @@ def frictional_chunks(
 
 @njit(cache=True, error_model="numpy", fastmath=FAST)
 def _gather_motion(block, m, pair_i, pair_j, velocity, angular_velocity):
-    """Relative velocity and both spins of the m near entries of a block."""
+    """Relative velocity and both spins of the m contacts of a block.
+
+    Gathered for the contacts only, after the normal staging has dropped the entries not
+    in contact (a quarter of them in a dense packing): 5-8 % off the frictional pair loop at
+    N = 10^4, against gathering them for every entry.
+    """
     for c in range(m):
         i = pair_i[c]
         j = pair_j[c]
@@ -373,9 +385,9 @@ def _scatter_frictional(block, m, pair_i, pair_j, entry, spring, buf, tbuf):
 
 
 @njit(cache=True)
-def frictionless_forces(position, radius, box_length, near, law, chunking, buffer, force):
+def frictionless_forces(position, radius, box_length, neighbours, law, chunking, buffer, force):
     """Total contact force on each particle (N), into ``force``."""
-    frictionless_chunks(position, radius, box_length, near, law, chunking, buffer)
+    frictionless_chunks(position, radius, box_length, neighbours, law, chunking, buffer)
     reduce_chunks(chunking, buffer, force)
 
 
@@ -386,7 +398,7 @@ def frictional_forces(
     angular_velocity,
     radius,
     box_length,
-    near,
+    neighbours,
     spring,
     dt,
     law,
@@ -403,7 +415,7 @@ def frictional_forces(
         angular_velocity,
         radius,
         box_length,
-        near,
+        neighbours,
         spring,
         dt,
         law,

@@ -9,16 +9,15 @@ v <- (v + dt/2 F/m) / (1 + gamma dt/2): time-reversible when gamma = 0, second o
 
 To touch each particle's memory as few times as possible, one parallel pass completes the
 chunk force buffers, does the closing half kicks (translation and rotation) of a step and,
-when another step follows, its opening half kicks, the drift and the largest displacements
-since the neighbour list and the near list were built: two passes over the particles per
-step, the other being the pair loop.
+when another step follows, its opening half kicks, the drift and the largest displacement
+since the list was built: two passes over the particles per step, the other being the pair
+loop.
 """
 
 import numpy as np
 from numba import njit, prange
 
 from .forces import FAST, add_shared, frictional_chunks, frictionless_chunks
-from .neighbours import build_near_list
 
 CONTINUE = 0
 REBUILD = 1
@@ -40,7 +39,6 @@ def _close_and_open(
     scale,
     new_box,
     reference_reduced,
-    near_reference_reduced,
     torque_buffer,
     torque,
     angular_velocity,
@@ -52,7 +50,7 @@ def _close_and_open(
 
     ``force`` and ``torque`` are written only when no step opens, i.e. when the caller is
     about to read them; a step that opens without closing reads them. Returns the largest
-    displacements (m) since the neighbour list and since the near list were built.
+    displacement (m) since the list was built.
     """
     # The kicks a step skips are multiplications by 1 and additions of 0 * F, exact for
     # finite forces: every combination of close/open runs the same branch-free arithmetic,
@@ -65,7 +63,6 @@ def _close_and_open(
     open_factor = keep if open_next else 1.0
     n_chunks = bounds.shape[0] - 1
     d2 = np.zeros(n_chunks)
-    d2_near = np.zeros(n_chunks)
     inv = 1.0 / new_box
     for c in prange(n_chunks):
         lo = np.uint64(bounds[c])
@@ -79,11 +76,9 @@ def _close_and_open(
             f = force
         if open_next:
             m = 0.0
-            m_near = 0.0
             for i in range(lo, hi):  # unsigned: no negative-index wraparound
                 h = half * inv_mass[i]
                 s = 0.0
-                s_near = 0.0
                 for a in range(3):
                     v = _kick(
                         velocity[i, a], h * f[i, a], closing, opening, close_factor, open_factor
@@ -95,12 +90,8 @@ def _close_and_open(
                     position[i, a] = x
                     d = x * inv - reference_reduced[i, a]
                     s += d * d
-                    d = x * inv - near_reference_reduced[i, a]
-                    s_near += d * d
                 m = max(m, s)
-                m_near = max(m_near, s_near)
             d2[c] = m
-            d2_near[c] = m_near
         else:
             for i in range(lo, hi):
                 h = half * inv_mass[i]
@@ -122,7 +113,7 @@ def _close_and_open(
                     angular_velocity[i, a] = (w + closing * (h * t[i, a])) + opening * (h * t[i, a])
                     if not open_next:
                         torque[i, a] = t[i, a]
-    return np.sqrt(d2.max()) * new_box, np.sqrt(d2_near.max()) * new_box
+    return np.sqrt(d2.max()) * new_box
 
 
 @njit(cache=True, error_model="numpy", fastmath=FAST)
@@ -137,17 +128,6 @@ def _stale(displacement, box_length, box_at_build, reach, r_max):
     # affine shrink by box/box_at_build and non-affine moves of at most d each, it is at
     # least reach * ratio - 2 d apart, and must stay beyond contact (2 R_max).
     return 2.0 * displacement >= reach * (box_length / box_at_build) - 2.0 * r_max
-
-
-@njit(cache=True)
-def _stale_near(displacement, box_length, box_at_build, margin, r_max):
-    # The near list left out the pairs farther apart than R_i + R_j + margin, a gap that
-    # depends on the pair: after a rescale by `ratio` and moves of at most d each, a pair of
-    # radii sum S is at least (S + margin) ratio - 2 d apart, beyond contact while
-    # 2 d < margin ratio + S (ratio - 1); the worst S is 2 R_max under compression, ~0 under
-    # expansion.
-    ratio = box_length / box_at_build
-    return 2.0 * displacement >= margin * ratio + 2.0 * r_max * min(ratio - 1.0, 0.0)
 
 
 @njit(cache=True)
@@ -167,14 +147,10 @@ def advance(
     dt,
     damping,
     neighbours,
-    near,
     spring,
     reference_reduced,
-    near_reference_reduced,
     box_at_build,
-    near_build,
     reach,
-    margin,
     r_max,
     law,
     chunking,
@@ -190,9 +166,7 @@ def advance(
     :func:`~.forces.reduce_chunks` and this function leave them. Returns early with
     status REBUILD in the middle of a step (after the drift, before the forces) when the
     neighbour list may miss a contact; the caller rebuilds it and calls again with
-    ``mid_step=True`` to finish that step. The near list (within ``margin`` of touching)
-    is rebuilt here from the neighbour list when it may miss one; ``near_build`` holds
-    (box length at its last build, number of builds).
+    ``mid_step=True`` to finish that step.
     """
     frictional = angular_velocity.shape[0] > 0
     keep = 1.0 - 0.5 * damping * dt
@@ -203,7 +177,7 @@ def advance(
         open_next = done < n_steps and not mid_step
         new_box = box_length + box_step if open_next else box_length
         if close or open_next:
-            d, d_near = _close_and_open(
+            d = _close_and_open(
                 chunking,
                 buffer,
                 force,
@@ -218,30 +192,14 @@ def advance(
                 new_box / box_length,
                 new_box,
                 reference_reduced,
-                near_reference_reduced,
                 torque_buffer,
                 torque,
                 angular_velocity,
                 inv_inertia,
             )
             box_length = new_box
-            if open_next:
-                if _stale(d, box_length, box_at_build, reach, r_max):
-                    return done, box_length, REBUILD
-                if _stale_near(d_near, box_length, near_build[0], margin, r_max):
-                    build_near_list(
-                        position,
-                        radius,
-                        box_length,
-                        neighbours,
-                        margin,
-                        chunking[0],
-                        near[1],
-                        spring,
-                        near_reference_reduced,
-                    )
-                    near_build[0] = box_length
-                    near_build[1] += 1
+            if open_next and _stale(d, box_length, box_at_build, reach, r_max):
+                return done, box_length, REBUILD
         if done >= n_steps:
             return done, box_length, CONTINUE
         mid_step = False
@@ -252,7 +210,7 @@ def advance(
                 angular_velocity,
                 radius,
                 box_length,
-                near,
+                neighbours,
                 spring,
                 dt,
                 law,
@@ -261,6 +219,6 @@ def advance(
                 torque_buffer,
             )
         else:
-            frictionless_chunks(position, radius, box_length, near, law, chunking, buffer)
+            frictionless_chunks(position, radius, box_length, neighbours, law, chunking, buffer)
         close = True
         done += 1

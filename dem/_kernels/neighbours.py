@@ -3,8 +3,6 @@
 import numpy as np
 from numba import njit, prange
 
-from .vector_math import FAST
-
 
 @njit(cache=True)
 def _cell_of(x, inv_cell, n_cells):
@@ -332,81 +330,6 @@ def image_shifts(box_length):
     return shifts
 
 
-@njit(cache=True, error_model="numpy", fastmath=FAST)
-def branch(x_i, x_j, shift):
-    """x_i - x_j + shift, with the box shift (0 or +-L) taken off the coordinate near L.
-
-    That coordinate lies within a factor 2 of L, so subtracting L is exact (Sterbenz), and
-    the difference of the two small numbers that remain is good to eps |x_i - x_j|. Formed
-    as (x_i - x_j) + shift it would lose eps L: in a box of 10^3 diameters, 4e-13 R,
-    4e-4 of an overlap of 1e-9 R.
-    """
-    return (x_i + min(shift, 0.0)) - (x_j - max(shift, 0.0))
-
-
-@njit(cache=True, parallel=True, error_model="numpy", fastmath=FAST)
-def build_near_list(
-    position, radius, box_length, neighbours, margin, bounds, count, spring, reference
-):
-    """Move the entries within ``margin`` (m) of touching to the front of their rows.
-
-    The near list is the neighbour list's first ``count[i]`` entries of each row i. The
-    pair loops walk it and write every entry into their blocks, without the compaction
-    that the third of the neighbour list not in contact would need (a store address that
-    waits on each contact test): the near list is ~5 % larger than the contact set, and is
-    rebuilt only when a pair left out could have come within touch
-    (:func:`~.integrate.advance`).
-
-    Each row is split stably into its near and its far entries, with their image codes and
-    (frictional scenes; ``spring`` has no rows otherwise) springs. The springs of the
-    entries left out are zeroed (they are not in contact and must not come back into
-    contact with a history), and ``reference`` takes the reduced positions x / L that the
-    displacements are measured from until the next build.
-    """
-    start, index, image = neighbours
-    frictional = spring.shape[0] > 0
-    shifts = image_shifts(box_length)
-    longest = 0
-    for i in range(start.shape[0] - 1):
-        longest = max(longest, start[i + 1] - start[i])
-    for c in prange(bounds.shape[0] - 1):
-        far_j = np.empty(longest, np.uint32)
-        far_image = np.empty(longest, np.uint8)
-        for i in range(bounds[c], bounds[c + 1]):
-            u = np.uint64(i)
-            ri = radius[u]
-            front = start[i]
-            n_far = 0
-            for k in range(start[i], start[i + 1]):
-                j = index[k]
-                code = image[k]
-                dx = branch(position[u, 0], position[j, 0], shifts[code, 0])
-                dy = branch(position[u, 1], position[j, 1], shifts[code, 1])
-                dz = branch(position[u, 2], position[j, 2], shifts[code, 2])
-                reach = ri + radius[j] + margin
-                if dx * dx + dy * dy + dz * dz < reach * reach:
-                    # front <= k: the near entries move forward in place
-                    index[front] = j
-                    image[front] = code
-                    if frictional:
-                        for a in range(3):
-                            spring[front, a] = spring[k, a]
-                    front += 1
-                else:
-                    far_j[n_far] = j
-                    far_image[n_far] = code
-                    n_far += 1
-            count[u] = front - start[i]
-            for q in range(n_far):
-                index[front + q] = far_j[q]
-                image[front + q] = far_image[q]
-                if frictional:
-                    for a in range(3):
-                        spring[front + q, a] = 0.0
-            for a in range(3):
-                reference[u, a] = position[u, a] / box_length
-
-
 @njit(cache=True)
 def wrap_into_box(position, box_length):
     """Map positions into [0, box_length) in place (the force loops leave them unwrapped)."""
@@ -427,27 +350,25 @@ def _grow(a, cap):
 
 
 @njit(cache=True)
-def carry_springs(old_start, old_count, old_index, old_spring, new_start, new_index):
+def carry_springs(old_start, old_index, old_spring, new_start, new_index):
     """Tangential springs of the new list, copied from the old one pair by pair.
 
     A contact keeps its history across a rebuild (pitfalls: lethe PR #642); pairs new to
-    the list start with a zero spring. Only the first ``old_count[i]`` entries of an old
-    row (its near entries, the only ones with springs) are searched, in any order: a few
-    per row.
+    the list start with a zero spring.
     """
     n = new_start.shape[0] - 1
     spring = np.zeros((new_index.shape[0], 3))
     for i in range(n):
-        lo = old_start[i]
-        hi = lo + old_count[i]
+        a = old_start[i]
+        a_end = old_start[i + 1]
         for k in range(new_start[i], new_start[i + 1]):
             j = new_index[k]
-            for a in range(lo, hi):
-                if old_index[a] == j:
-                    spring[k, 0] = old_spring[a, 0]
-                    spring[k, 1] = old_spring[a, 1]
-                    spring[k, 2] = old_spring[a, 2]
-                    break
+            while a < a_end and old_index[a] < j:
+                a += 1
+            if a < a_end and old_index[a] == j:
+                spring[k, 0] = old_spring[a, 0]
+                spring[k, 1] = old_spring[a, 1]
+                spring[k, 2] = old_spring[a, 2]
     return spring
 
 

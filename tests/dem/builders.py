@@ -51,7 +51,6 @@ def engine_for(
     max_overlap=0.1,
     velocity=None,
     angular_velocity=None,
-    near_margin_fraction=None,
 ):
     state = at_rest(position.copy(), radius.copy(), density, box, law.frictional)
     if velocity is not None:
@@ -67,9 +66,6 @@ def engine_for(
         skin_fraction * 2 * radius.mean(),
         threads,
         chunks=chunks,
-        near_margin=None
-        if near_margin_fraction is None
-        else near_margin_fraction * skin_fraction * 2 * radius.mean(),
     )
 
 

@@ -767,7 +767,7 @@ def test_emulsion_law_of_exponent_one_is_the_linear_law(tmp_path):
             e.state.position,
             e.state.radius,
             e.state.box_length,
-            e._near,
+            e._neighbours,
             (linear_law.prefactor, 1.0, kind, 0.0, 0.0, power_table(0.0)),
             e._chunking,
             e.buffer,

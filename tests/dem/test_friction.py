@@ -21,13 +21,8 @@ class Pair:
         self.x = np.array([[box / 2, box / 2, box / 2], [box / 2 - d, box / 2, box / 2]])
         self.box, self.overlap = box, overlap
         self.r_eff = 2 * r[0] * r[1] / (r[0] + r[1])
-        # one near entry, pair (0, 1), image code 13: no periodic shift
-        self.near = (
-            np.array([0, 1, 1]),
-            np.array([1, 0], np.uint32),
-            np.array([1], np.uint32),
-            np.array([13], np.uint8),
-        )
+        # one neighbour entry, pair (0, 1), image code 13: no periodic shift
+        self.neighbours = (np.array([0, 1, 1]), np.array([1], np.uint32), np.array([13], np.uint8))
         self.spring = np.zeros((1, 3))
         self.force = np.zeros((2, 3))
         self.torque = np.zeros((2, 3))
@@ -43,7 +38,7 @@ class Pair:
             w,
             self.r,
             self.box,
-            self.near,
+            self.neighbours,
             self.spring,
             dt,
             self.law.kernel_parameters,
