@@ -431,6 +431,41 @@ def unexplained_mask(S, image, background_grey, contrast_grey, sigma_vox=1.0, di
     return ndimage.binary_dilation(m, iterations=dilate) if m.any() else m
 
 
+#: voxels further than this many noise sigmas from a level fit are left out of it
+LEVEL_CLIP_SIGMAS = 4.0
+
+
+def clipped_levels(design, image, noise_grey, clip=LEVEL_CLIP_SIGMAS, rounds=3):
+    """Linear least squares for grey levels, image ~ design @ levels, with the voxels more
+    than ``clip`` noise sigmas off the fit left out and the fit repeated.
+
+    A droplet the model holds where the image has none (a spurious or misplaced detection:
+    12 of 227 on a dim synth stack) puts background voxels among the droplets'. In a plain
+    fit they lowered the droplet level by 0.56 grey (0.7 % of the contrast), which the
+    facet estimators, integrating over cylinders of tens of um^3, read as +20 % of area.
+
+    Parameters
+    ----------
+    design : ndarray, shape (n, k)
+    image : ndarray, shape (n,)
+        Grey levels of the voxels.
+    noise_grey : float
+        Noise sigma (grey levels) at the droplet level.
+
+    Returns
+    -------
+    ndarray, shape (k,)
+    """
+    keep = np.ones(len(image), bool)
+    for _ in range(rounds):
+        levels, *_ = np.linalg.lstsq(design[keep], image[keep], rcond=None)
+        new = np.abs(image - design @ levels) < clip * noise_grey
+        if new.sum() < 100 or np.array_equal(new, keep):
+            break
+        keep = new
+    return levels
+
+
 def fit_levels(S, image, weight):
     """Least-squares background and contrast: I ~ bg + contrast min(1, S) on weighted voxels."""
     w = weight.astype(bool)
@@ -747,6 +782,7 @@ def polish_exact(
     facet_thickness_um=0.4,
     return_covariance=False,
     rim_um=0.0,
+    noise_grey=None,
 ):
     """Gauss-Newton refinement of the annealed droplets against the exact forward model.
 
@@ -758,7 +794,9 @@ def polish_exact(
     also contains those facets (discs of the measured area in the current radical planes), so
     that their blurred tails do not pull the droplets together. With ``rim_um`` > 0 the
     spheres' contact lines are rounded over that width (``reconstruction.render_rim``): the
-    darker band about each face otherwise shrinks the spheres.
+    darker band about each face otherwise shrinks the spheres. With ``noise_grey`` (the
+    noise sigma, grey levels) the grey levels are fitted with the outliers left out
+    (:func:`clipped_levels`).
 
     Returns
     -------
@@ -816,7 +854,11 @@ def polish_exact(
         # model = bg + k occ + (I_facet - bg - k) F is linear in (bg, k): fit them with the facets
         # in place, otherwise the facets' tails inflate the droplet level and every droplet shrinks
         A = np.vstack([1.0 - fac[w], occ[w] - fac[w]]).T
-        (bg, contrast), *_ = np.linalg.lstsq(A, image[w] - facet_grey * fac[w], rcond=None)
+        y = image[w] - facet_grey * fac[w]
+        if noise_grey is None:
+            (bg, contrast), *_ = np.linalg.lstsq(A, y, rcond=None)
+        else:
+            bg, contrast = clipped_levels(A, y, noise_grey)
         model = bg * (1.0 - fac) + contrast * (occ - fac) + facet_grey * fac
         resid = (image - model) * w
         history.append(float(np.sum(resid**2)))

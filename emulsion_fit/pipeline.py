@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from . import StackError, __version__, diagnostics
-from .annealing import anneal, polish_exact, radius_bias_um, weight_map
+from .annealing import anneal, clipped_levels, polish_exact, radius_bias_um, weight_map
 from .calibration import calibrate_facet_sheet, estimate_noise_model, estimate_psf
 from .contacts import Contacts, measure_contacts
 from .detection import detect_droplets, estimate_grey_levels
@@ -28,8 +28,9 @@ from .reconstruction import film_slab_areas_um2, render_facets, render_image_mod
 #: facet model the areas are first measured with when the stack's calibration is estimated
 FACET_GREY_START = 210.0
 FACET_THICKNESS_START_UM = 0.4
-#: significance (A_mea / sigma) of the facets the first sheet calibration falls back on when
-#: too few of those >= 20 sigma are resolved (dim facets)
+#: significance (A_mea / sigma) of the facets the sheet calibration rests on, and the one it
+#: falls back on, in any round, when too few of those are resolved (dim facets)
+STRICT_SIGNIFICANCE = 20.0
 FALLBACK_SIGNIFICANCE = 10.0
 
 #: ``matched``: plain integral, then the matched filter; ``integral``: plain integral only
@@ -306,8 +307,10 @@ def _measure(
             w &= inner
     if w.sum() < 100:
         w = weight.astype(bool)
+    # a spurious droplet's background voxels would lower the droplet level, which the
+    # integrals over the cylinders (tens of um^3 each) read as area: leave out the outliers
     A = np.vstack([np.ones(int(w.sum())), occ[w]]).T
-    (bg, contrast), *_ = np.linalg.lstsq(A, stack.image[w].astype(np.float64), rcond=None)
+    bg, contrast = clipped_levels(A, stack.image[w].astype(np.float64), noise)
     sheet = (facet_grey - (bg + contrast)) * facet_thickness_um
     if sheet <= 0:
         raise StackError(
@@ -603,21 +606,23 @@ def _calibrate_facets(
     from .calibration import AREA_SCALES, AREA_SCALES_FINE
 
     args = (stack, contacts, image_model, facet_grey - droplet, thickness, sheet0)
+    scales = AREA_SCALES_FINE if fine else AREA_SCALES
+    # a sheet assumed too bright makes every facet look small: be lenient at first
+    min_resolution = 1.5 if fine else 1.0
+    significance = STRICT_SIGNIFICANCE
     cal = calibrate_facet_sheet(
-        *args,
-        scales=AREA_SCALES_FINE if fine else AREA_SCALES,
-        # a sheet assumed too bright makes every facet look small: be lenient at first
-        min_resolution=1.5 if fine else 1.0,
+        *args, scales=scales, min_resolution=min_resolution, min_significance=significance
     )
-    if cal is None and not fine:
-        # dim facets: too few bracketed among those >= 20 sigma. The first estimate may rest
-        # on more, noisier shapes (>= 10 sigma); the strict rounds after it then see the
-        # facets at their true size
+    if cal is None:
+        # dim facets: too few bracketed among those >= 20 sigma. The estimate rests on more,
+        # noisier shapes (>= 10 sigma), in the fine rounds as in the first
+        significance = FALLBACK_SIGNIFICANCE
         cal = calibrate_facet_sheet(
-            *args, scales=AREA_SCALES, min_resolution=1.0, min_significance=FALLBACK_SIGNIFICANCE
+            *args, scales=scales, min_resolution=min_resolution, min_significance=significance
         )
-        if cal is not None:
-            record["facet_start_min_significance"] = FALLBACK_SIGNIFICANCE
+    record.setdefault("facet_min_significance_history", []).append(
+        significance if cal is not None else None
+    )
     if cal is None and record.get("facet_source") == "estimated":
         return facet_grey  # keep the estimate of the previous round
     record["facet"] = cal.summary() if cal is not None else "not enough resolved facets"
@@ -785,7 +790,14 @@ def fit_stack(stack, progress=True, **options):
     cov = None
     bias = 0.0
     if opt["polish_iterations"] > 0:
-        c1, r1, h = polish_exact(stack, c1, r1, res.weight, n_iterations=opt["polish_iterations"])
+        c1, r1, h = polish_exact(
+            stack,
+            c1,
+            r1,
+            res.weight,
+            n_iterations=opt["polish_iterations"],
+            noise_grey=levels.noise,
+        )
         polish_hist += h
         # The film is judged on the final droplets only: before this polish the facets'
         # blurred tails have pulled the droplets together, so the gaps beside the facets read
@@ -815,6 +827,7 @@ def fit_stack(stack, progress=True, **options):
                 facet_thickness_um=thickness,
                 return_covariance=True,
                 rim_um=calibration["rim"]["k_um"],
+                noise_grey=levels.noise,
             )
             polish_hist += h
     elif opt["correct_radius_bias"]:

@@ -432,7 +432,7 @@ def test_dim_facets_are_calibrated_from_fainter_shapes_first():
     """Facets 50 grey over the droplets (sheet 20 grey um against the assumed 48): measured
     with the assumed sheet they look 2.4x too small, and too few of those >= 20 sigma are
     bracketed by the trial discs. The first estimate falls back on those >= 10 sigma; the
-    strict rounds then see the facets at their size. Without it a came out 4x too large."""
+    rounds after it see the facets at their size. Without it a came out 4x too large."""
     from emulsion_fit.pipeline import fit_stack
     from emulsion_fit.synth import synthesize
 
@@ -440,7 +440,7 @@ def test_dim_facets_are_calibrated_from_fainter_shapes_first():
     r = fit_stack(stack, progress=False, n_sweeps=3, polish_iterations=1, n_bootstrap=50)
     cal = r.calibration
     assert cal["facet_source"] == "estimated"
-    assert cal["facet_start_min_significance"] == 10.0
+    assert cal["facet_min_significance_history"][0] == 10.0
     assert cal["facet"]["sheet_grey_um"] == pytest.approx((140.0 - 90.0) * 0.4, rel=0.15)
     assert "facet_calibration_missing" not in {w["code"] for w in r.warnings}
 
@@ -487,3 +487,25 @@ def test_rim_check_warns_where_the_contact_lines_are_rounded():
         else:
             assert check["k_um"] == 0.0
             assert fit.area_exponent == pytest.approx(0.85, abs=0.03)
+
+
+def test_levels_for_the_facet_areas_ignore_a_spurious_droplet():
+    """A droplet the model holds where the image shows background (a spurious detection)
+    puts background voxels among the droplets'. A plain two-level fit then reads the droplet
+    level low by ~contrast x (their share), which the facet integrals turn into area; the
+    clipped fit leaves those voxels out and recovers both levels."""
+    from emulsion_fit.pipeline import _fit_levels
+
+    rng = np.random.default_rng(4)
+    bg, contrast, noise = 31.0, 80.0, 5.0
+    occupancy = np.concatenate([np.ones(60000), np.zeros(30000), rng.uniform(0, 1, 10000)])
+    image = bg + contrast * occupancy + rng.normal(0, noise, occupancy.size)
+    model = occupancy.copy()
+    model[60000:61000] = 0.0  # a true droplet's voxels the model misses are bright outliers
+    model[60000 + 5000 : 60000 + 7000] = 1.0  # a spurious droplet in the background
+    A = np.vstack([np.ones(model.size), model]).T
+    (plain_bg, plain_contrast), *_ = np.linalg.lstsq(A, image, rcond=None)
+    assert abs(plain_bg + plain_contrast - bg - contrast) > 1.0
+    fit_bg, fit_contrast = _fit_levels(image, model, noise)
+    assert fit_bg == pytest.approx(bg, abs=0.15)
+    assert fit_bg + fit_contrast == pytest.approx(bg + contrast, abs=0.1)
