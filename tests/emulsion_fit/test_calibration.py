@@ -494,7 +494,7 @@ def test_levels_for_the_facet_areas_ignore_a_spurious_droplet():
     puts background voxels among the droplets'. A plain two-level fit then reads the droplet
     level low by ~contrast x (their share), which the facet integrals turn into area; the
     clipped fit leaves those voxels out and recovers both levels."""
-    from emulsion_fit.pipeline import _fit_levels
+    from emulsion_fit.annealing import clipped_levels
 
     rng = np.random.default_rng(4)
     bg, contrast, noise = 31.0, 80.0, 5.0
@@ -506,6 +506,6 @@ def test_levels_for_the_facet_areas_ignore_a_spurious_droplet():
     A = np.vstack([np.ones(model.size), model]).T
     (plain_bg, plain_contrast), *_ = np.linalg.lstsq(A, image, rcond=None)
     assert abs(plain_bg + plain_contrast - bg - contrast) > 1.0
-    fit_bg, fit_contrast = _fit_levels(image, model, noise)
+    fit_bg, fit_contrast = clipped_levels(A, image, noise)
     assert fit_bg == pytest.approx(bg, abs=0.15)
     assert fit_bg + fit_contrast == pytest.approx(bg + contrast, abs=0.1)
