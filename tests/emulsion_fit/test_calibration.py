@@ -501,8 +501,8 @@ def test_levels_for_the_facet_areas_ignore_a_spurious_droplet():
     occupancy = np.concatenate([np.ones(60000), np.zeros(30000), rng.uniform(0, 1, 10000)])
     image = bg + contrast * occupancy + rng.normal(0, noise, occupancy.size)
     model = occupancy.copy()
-    model[60000:61000] = 0.0  # a true droplet's voxels the model misses are bright outliers
-    model[60000 + 5000 : 60000 + 7000] = 1.0  # a spurious droplet in the background
+    model[:1000] = 0.0  # a droplet the model misses: bright outliers
+    model[65000:67000] = 1.0  # a spurious droplet in the background: dark outliers
     A = np.vstack([np.ones(model.size), model]).T
     (plain_bg, plain_contrast), *_ = np.linalg.lstsq(A, image, rcond=None)
     assert abs(plain_bg + plain_contrast - bg - contrast) > 1.0
