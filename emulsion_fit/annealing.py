@@ -769,6 +769,11 @@ def _normal_equations(S, resid, weight, params, s2, vox, contrast, JTJ, JTr):
                             JTJ[i, a, b] += ga * contrast * g[b]
 
 
+#: the polish with a film leaves out the voxels where the film takes more than this fraction
+#: of the droplet contrast
+FILM_POLISH_MASK = 0.01
+
+
 def polish_exact(
     stack,
     centres_um,
@@ -783,6 +788,7 @@ def polish_exact(
     return_covariance=False,
     rim_um=0.0,
     noise_grey=None,
+    film_um=0.0,
 ):
     """Gauss-Newton refinement of the annealed droplets against the exact forward model.
 
@@ -794,7 +800,11 @@ def polish_exact(
     also contains those facets (discs of the measured area in the current radical planes), so
     that their blurred tails do not pull the droplets together. With ``rim_um`` > 0 the
     spheres' contact lines are rounded over that width (``reconstruction.render_rim``): the
-    darker band about each face otherwise shrinks the spheres. With ``noise_grey`` (the
+    darker band about each face otherwise shrinks the spheres. With ``film_um`` > 0 a film of
+    continuous phase that thick darkens each facet pair's face outside its facet
+    (``reconstruction.render_film``), which otherwise shrinks the spheres too (by 0.05 um
+    on a 0.15 um film, measured), and the voxels where the film darkens the model by more
+    than ``FILM_POLISH_MASK`` of the contrast are left out. With ``noise_grey`` (the
     noise sigma, grey levels) the grey levels are fitted with the outliers left out
     (:func:`clipped_levels`).
 
@@ -806,7 +816,7 @@ def polish_exact(
     covariance : ndarray, shape (N, 4, 4)
         Only with ``return_covariance``: sigma^2 (J^T W J)^-1 of (z, y, x, R) per droplet, um^2.
     """
-    from .reconstruction import render_facets, render_image_model
+    from .reconstruction import render_facets, render_film, render_image_model
 
     vox = np.asarray(stack.voxel_size_um, float)
     s2 = effective_sigma_um(stack.psf_sigma_um, vox) ** 2
@@ -819,6 +829,21 @@ def polish_exact(
         )
     )
     image = stack.image.astype(np.float64)
+    if film_um > 0 and facet_pairs is not None and len(facet_pairs):
+        # the faces' grey rests on the film's model more than on the spheres: fit the spheres
+        # to their free surfaces. With those voxels in, the steps won back ~15 % of the
+        # spheres' error per iteration (0.05 um to 0.019 um in 9); without, 0.028 to 0.006 um
+        film = render_film(
+            stack.shape,
+            vox,
+            stack.psf_sigma_um,
+            params[:, :3],
+            params[:, 3],
+            np.asarray(facet_pairs, int),
+            facet_areas_um2,
+            film_um,
+        )
+        weight = (weight.astype(bool) & (film < FILM_POLISH_MASK)).astype(np.uint8)
     w = weight.astype(bool)
     history = []
     for _ in range(n_iterations + 1):
@@ -851,6 +876,17 @@ def polish_exact(
             fac = render_facets(
                 stack.shape, vox, stack.psf_sigma_um, pts, nrm, facet_areas_um2, facet_thickness_um
             ).astype(np.float64)
+            if film_um > 0:
+                occ -= render_film(
+                    stack.shape,
+                    vox,
+                    stack.psf_sigma_um,
+                    params[:, :3],
+                    params[:, 3],
+                    fp,
+                    facet_areas_um2,
+                    film_um,
+                )
         # model = bg + k occ + (I_facet - bg - k) F is linear in (bg, k): fit them with the facets
         # in place, otherwise the facets' tails inflate the droplet level and every droplet shrinks
         A = np.vstack([1.0 - fac[w], occ[w] - fac[w]]).T

@@ -249,7 +249,12 @@ def _calibration_lines(cal):
     if film.get("mode") == "auto" and "thickness_um" in film:
         out.append(
             f"film of continuous phase {film['thickness_um']:.3f} um (estimated; "
-            f"{'modelled' if film.get('applied') else 'none seen'})"
+            f"{'modelled' if film.get('applied') else 'none seen'}"
+            + (
+                f"; droplets polished again with {film['polished_with_um']:.3f} um)"
+                if "polished_with_um" in film
+                else ")"
+            )
         )
     return out
 

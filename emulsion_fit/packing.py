@@ -298,14 +298,15 @@ def rim_volumes(centres_um, radii_um, rounding_um, box_length_um=None):
     return out
 
 
-def volume_equivalent_radii(centres_um, radii_um, box_length_um=None, rim_um=0.0):
+def volume_equivalent_radii(centres_um, radii_um, box_length_um=None, rim_um=0.0, removed_um3=None):
     """Radius of the undeformed ball with each reconstructed droplet's volume.
 
     The droplet is its sphere cut by the radical planes of the spheres it overlaps
     (:func:`truncated_volumes`), less what its contact lines rounded over ``rim_um`` take
-    (:func:`rim_volumes`). A liquid droplet keeps its volume when pressed, so this, not
-    the fitted sphere's radius, is the radius before deformation; the fitted sphere follows
-    the free surface, which bulges out as the faces flatten.
+    (:func:`rim_volumes`) and ``removed_um3`` (a film of continuous phase on its faces). A
+    liquid droplet keeps its volume when pressed, so this, not the fitted sphere's radius, is
+    the radius before deformation; the fitted sphere follows the free surface, which bulges
+    out as the faces flatten.
 
     Parameters
     ----------
@@ -316,6 +317,8 @@ def volume_equivalent_radii(centres_um, radii_um, box_length_um=None, rim_um=0.0
         Periodic cube side; open space if omitted.
     rim_um : float
         Rounding width of the contact lines (0: sharp creases).
+    removed_um3 : ndarray, shape (N,), optional
+        Further volume each droplet lacks (um^3).
 
     Returns
     -------
@@ -326,6 +329,8 @@ def volume_equivalent_radii(centres_um, radii_um, box_length_um=None, rim_um=0.0
     volume = truncated_volumes(centres_um, radii_um, box_length_um) - rim_volumes(
         centres_um, radii_um, rim_um, box_length_um
     )
+    if removed_um3 is not None:
+        volume = volume - removed_um3
     out = np.full(len(volume), np.nan)
     ok = volume > 0
     out[ok] = np.cbrt(volume[ok] * 3 / (4 * np.pi))

@@ -113,6 +113,20 @@ def _overlap_with_radii(contacts, centres, radii):
     return out
 
 
+def _volume_radii(centres, radii, contacts, rim_um, film_um):
+    """Volume-equivalent radii of the droplets, less their contact lines' rounding over
+    ``rim_um`` and the film ``film_um`` thick on their faces outside the facets (half of each
+    face's slab, :func:`~.reconstruction.film_slab_areas_um2`, to either droplet)."""
+    removed = None
+    if film_um > 0 and len(contacts.pairs):
+        slab, _, _ = film_slab_areas_um2(centres, radii, contacts.pairs, film_um)
+        half = 0.5 * film_um * np.clip(slab - np.clip(contacts.area_mea_um2, 0, None), 0, None)
+        removed = np.zeros(len(radii))
+        np.add.at(removed, contacts.pairs[:, 0], half)
+        np.add.at(removed, contacts.pairs[:, 1], half)
+    return volume_equivalent_radii(centres, radii, rim_um=rim_um, removed_um3=removed)
+
+
 def _select(contacts, opt, extra=None):
     """Contacts that enter the fit.
 
@@ -148,6 +162,8 @@ def _sigma_xi(contacts, cov):
     return np.sqrt(np.clip(var, 0, None))
 
 
+#: the polish with a film in the model runs this many times ``polish_iterations``
+FILM_POLISH_ITERATIONS = 3
 #: film template: continuous phase of this thickness on the faces outside the facets (um)
 FILM_NOMINAL_THICKNESS_UM = 0.1
 #: smallest film put into the model, in units of the nominal thickness (5 nm)
@@ -632,12 +648,15 @@ def _calibrate_facets(
     return droplet + cal.sheet_grey_um / thickness
 
 
-def _rim_check(stack, centres, radii, weight, measure, contacts, selected, fit, radius, fit_kw):
+def _rim_check(
+    stack, centres, radii, weight, measure, contacts, selected, fit, radius, fit_kw, film_um
+):
     """The rounding of the contact lines that the image shows, measured on the final droplets
     and left out of the law, and b with it modelled (:func:`diagnostics.rim_split`).
 
     ``measure`` holds ``_measure``'s keywords (its ``rim`` is replaced); ``contacts``,
-    ``selected`` and ``fit`` are the law's, with the ``radius`` definition it used. Returns
+    ``selected`` and ``fit`` are the law's, with the ``radius`` definition it used and the
+    film (``film_um``) its volume radii were taken with. Returns
     the split, or ``k_um`` = 0 and ``k_upper_um`` when no rounding is seen.
     """
     rim = {"mode": "auto", "k_um": 0.0}
@@ -649,7 +668,7 @@ def _rim_check(stack, centres, radii, weight, measure, contacts, selected, fit, 
     )
     if radius == "volume":
         rounded = _overlap_with_radii(
-            rounded, centres, volume_equivalent_radii(centres, radii, rim_um=rim["k_um"])
+            rounded, centres, _volume_radii(centres, radii, rounded, rim["k_um"], film_um)
         )
     return diagnostics.rim_split(rounded, selected, fit, rim, fit_kw)
 
@@ -838,6 +857,39 @@ def fit_stack(stack, progress=True, **options):
     after, levels_after, image_model, facet_grey = _measure_calibrated(
         stack, c1, r1, res.weight, facet_grey, measure, calibration, estimate_facets
     )
+    times["contacts_after_s"] = time.perf_counter() - t
+    film = calibration["film"]
+    film_um = film["thickness_um"] if film.get("applied") else 0.0
+    if film_um > 0 and opt["polish_iterations"] > 0:
+        # the film darkens every face, and the polish, which had not seen it, shrank the
+        # spheres (0.05 um on a 0.15 um film): polish again with it in the model, measure
+        # again. Three times the iterations: 3 left 0.011 um of that, 9 0.006 (measured)
+        t = time.perf_counter()
+        c1, r1, h, cov = polish_exact(
+            stack,
+            c1,
+            r1,
+            res.weight,
+            n_iterations=FILM_POLISH_ITERATIONS * opt["polish_iterations"],
+            facet_pairs=after.pairs,
+            facet_areas_um2=np.clip(after.area_mea_um2, 0, None),
+            facet_grey=facet_grey,
+            facet_thickness_um=thickness,
+            return_covariance=True,
+            rim_um=calibration["rim"]["k_um"],
+            noise_grey=levels.noise,
+            film_um=film_um,
+        )
+        polish_hist += h
+        film["polished_with_um"] = film_um
+        times["polish_s"] += time.perf_counter() - t
+        t = time.perf_counter()
+        after, levels_after, image_model, facet_grey = _measure_calibrated(
+            stack, c1, r1, res.weight, facet_grey, measure, calibration, estimate_facets
+        )
+        film_um = film["thickness_um"] if film.get("applied") else 0.0
+        times["contacts_after_s"] += time.perf_counter() - t
+    t = time.perf_counter()
     if not estimate_facets:
         # a given facet grey level is checked against the resolved facets, not replaced
         _calibrate_facets(
@@ -847,7 +899,7 @@ def fit_stack(stack, progress=True, **options):
     calibration["grey_levels"] = [levels_after[0], levels_after[0] + levels_after[1]]
     calibration["facet_grey"] = float(facet_grey)
     calibration["facet_thickness_um"] = float(thickness)
-    times["contacts_after_s"] = time.perf_counter() - t
+    times["contacts_after_s"] += time.perf_counter() - t
     t = time.perf_counter()
     # the detected droplets measured with the same imaging calibration (paper, Fig. 2 inset)
     w0 = weight_map(stack, levels)
@@ -861,8 +913,8 @@ def fit_stack(stack, progress=True, **options):
     before, _lv, _m = _measure(stack, c0, r0, w0, **final)
     rim_um = calibration["rim"]["k_um"]
     if opt["radius_definition"] == "volume":
-        after = _overlap_with_radii(after, c1, volume_equivalent_radii(c1, r1, rim_um=rim_um))
-        before = _overlap_with_radii(before, c0, volume_equivalent_radii(c0, r0, rim_um=rim_um))
+        after = _overlap_with_radii(after, c1, _volume_radii(c1, r1, after, rim_um, film_um))
+        before = _overlap_with_radii(before, c0, _volume_radii(c0, r0, before, rim_um, film_um))
     sel_before = _select(before, opt)
     times["contacts_before_s"] = time.perf_counter() - t
     dr = np.abs(r1 - r0) / r0
@@ -949,6 +1001,7 @@ def fit_stack(stack, progress=True, **options):
             fit_after,
             opt["radius_definition"],
             check_kw,
+            film_um,
         )
     checks, warnings = _model_checks(
         stack,
@@ -970,7 +1023,7 @@ def fit_stack(stack, progress=True, **options):
     # would be under the other meaning of "undeformed radius"
     other = "volume" if opt["radius_definition"] == "sphere" else "sphere"
     alt = _overlap_with_radii(
-        after, c1, volume_equivalent_radii(c1, r1, rim_um=rim_um) if other == "volume" else r1
+        after, c1, _volume_radii(c1, r1, after, rim_um, film_um) if other == "volume" else r1
     )
     checks["radius_definition"] = diagnostics.radius_definition_split(
         alt, _select(alt, opt, stable_pair), fit_after, opt["radius_definition"], check_kw

@@ -472,6 +472,23 @@ def film_slab_areas_um2(centres_um, radii_um, pairs, thickness_um):
     return np.pi * np.clip(rc**2 + d * h / 4 - h**2 / 12, 0, None), pts, nrm
 
 
+def render_film(
+    shape, voxel_size_um, psf_sigma_um, centres_um, radii_um, pairs, facet_areas_um2, thickness_um
+):
+    """Image model (float32, 0 to 1) of the droplet a film of continuous phase takes away.
+
+    The film of ``thickness_um`` is the slab about each pair's radical plane cut from the
+    spheres' union (:func:`film_slab_areas_um2`), less the facet disc of ``facet_areas_um2``
+    (negative areas: no facet), both drawn as sheets of that thickness. Subtracted from the
+    spheres' occupancy it darkens each face outside its facet.
+    """
+    slab, pts, nrm = film_slab_areas_um2(centres_um, radii_um, pairs, thickness_um)
+    args = (shape, voxel_size_um, psf_sigma_um, pts, nrm)
+    face = render_facets(*args, slab, thickness_um)
+    facet = render_facets(*args, np.clip(facet_areas_um2, 0, None), thickness_um)
+    return np.clip(face - facet, 0, None)
+
+
 def effective_sigma_um(psf_sigma_um, voxel_size_um):
     """PSF plus voxel averaging as one Gaussian: sigma_eff^2 = sigma_psf^2 + d^2 / 12 per axis."""
     return np.sqrt(

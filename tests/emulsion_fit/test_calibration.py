@@ -334,7 +334,7 @@ def test_facet_sheet_from_resolved_facets(assumed_grey):
     assert record["facet_source"] == "estimated"
     assert record["facet"]["sheet_grey_um"] == pytest.approx(true_sheet, rel=0.06)
     assert record["facet"]["log_ratio_spread"] < 0.3
-    ratio = con.area_mea_um2 / truth["area_true_um2"][_truth_index(con, truth)]
+    ratio = con.area_mea_um2 / truth["area_true_um2"][_truth_index(con.pairs, truth)]
     assert np.median(ratio) == pytest.approx(1.0, abs=0.06)
 
 
@@ -367,7 +367,7 @@ def test_film_detected_and_modelled_only_when_present():
         stack, c, r, truth = _pairs_stack(film=film)
         record = {"mode": "auto"}
         con, _levels, _model = _measure_pairs(stack, c, r, true_sheet_grey, film=record)
-        ratio = np.median(con.area_mea_um2 / truth["area_true_um2"][_truth_index(con, truth)])
+        ratio = np.median(con.area_mea_um2 / truth["area_true_um2"][_truth_index(con.pairs, truth)])
         results[film] = (record, ratio)
     off, on = results[False], results[True]
     assert not off[0]["applied"]
@@ -394,14 +394,49 @@ def test_film_thickness_follows_the_slab_cut_from_the_spheres_union():
         stack, c, r, truth = _pairs_stack(film=True, offset_um=offset, shape=shape)
         record = {"mode": "auto"}
         con, _levels, _model = _measure_pairs(stack, c, r, 205.0, film=record)
-        ratio = np.median(con.area_mea_um2 / truth["area_true_um2"][_truth_index(con, truth)])
+        ratio = np.median(con.area_mea_um2 / truth["area_true_um2"][_truth_index(con.pairs, truth)])
         assert record["thickness_um"] == pytest.approx(0.15, rel=0.2), (offset, shape)
         assert ratio == pytest.approx(1.0, abs=0.1), (offset, shape)
 
 
-def _truth_index(con, truth):
+def test_polish_with_the_film_keeps_the_true_spheres():
+    """A film of continuous phase darkens each face outside its facet. A polish that does not
+    model it pushes the droplets of a pair apart (0.037 um, measured) and shrinks them, so xi
+    reads ~0.03 um short; with the film (0.15 um, the phantom's) in its model the true
+    spheres stay where they are. Truncated spheres: the phantom does not round their edges,
+    so the film is all that the spheres do not explain."""
+    from emulsion_fit.annealing import polish_exact
+    from emulsion_fit.packing import overlapping_pairs
+
+    stack, c, r, truth = _pairs_stack(film=True)
+    pairs = overlapping_pairs(c, r)[0]
+    areas = truth["area_true_um2"][_truth_index(pairs, truth)]
+
+    def xi_error(film_um):
+        c1, r1, _ = polish_exact(
+            stack,
+            c,
+            r,
+            np.ones(stack.shape, np.uint8),
+            n_iterations=3,
+            facet_pairs=pairs,
+            facet_areas_um2=areas,
+            facet_grey=205.0,
+            facet_thickness_um=0.3 * GAUSS_FWHM_INTEGRAL,
+            noise_grey=5.0,
+            film_um=film_um,
+        )
+        i, j = pairs[:, 0], pairs[:, 1]
+        d1, d0 = (np.linalg.norm(x[i] - x[j], axis=1) for x in (c1, c))
+        return np.mean((r1[i] - r[i] + r1[j] - r[j] - (d1 - d0)) / 2)
+
+    assert xi_error(0.0) < -0.015
+    assert abs(xi_error(0.15)) < 0.004
+
+
+def _truth_index(pairs, truth):
     lookup = {tuple(p): k for k, p in enumerate(np.sort(truth["contacts"], axis=1))}
-    return np.array([lookup[tuple(p)] for p in np.sort(con.pairs, axis=1)])
+    return np.array([lookup[tuple(p)] for p in np.sort(pairs, axis=1)])
 
 
 def test_film_is_judged_on_the_final_droplets_only(monkeypatch, small_pair_stack):
@@ -456,7 +491,7 @@ def test_rim_estimated_only_where_the_contact_lines_are_rounded():
         stack, c, r, truth = _pairs_stack(shape=shape)
         rim = {"mode": "auto", "k_um": 0.0}
         con, _levels, _model = _measure_pairs(stack, c, r, 205.0, rim=rim)
-        ratio = np.median(con.area_mea_um2 / truth["area_true_um2"][_truth_index(con, truth)])
+        ratio = np.median(con.area_mea_um2 / truth["area_true_um2"][_truth_index(con.pairs, truth)])
         results[shape] = (rim, ratio)
     sharp, rounded = results["truncated_spheres"], results["volume_conserving"]
     assert not sharp[0]["applied"]
