@@ -434,6 +434,26 @@ def test_polish_with_the_film_keeps_the_true_spheres():
     assert abs(xi_error(0.15)) < 0.004
 
 
+def test_volume_radii_take_off_the_film():
+    """A volume-conserving droplet under a film lacks half of each face's slab outside the
+    facet; its free surface bulges to keep the volume. From the phantom's free-surface spheres
+    and areas, the volume radii with the film (and the phantom's 0.15 um rounding) taken off
+    give the undeformed R to 0.2 nm; without the film they are 4.5 nm over."""
+    from types import SimpleNamespace
+
+    from emulsion_fit.packing import overlapping_pairs
+    from emulsion_fit.pipeline import _volume_radii
+
+    _stack, c, r, truth = _pairs_stack(film=True, shape="volume_conserving")
+    pairs = overlapping_pairs(c, r)[0]
+    contacts = SimpleNamespace(
+        pairs=pairs, area_mea_um2=truth["area_true_um2"][_truth_index(pairs, truth)]
+    )
+    error = _volume_radii(c, r, contacts, 0.15, 0.15) - truth["radii_um"]
+    assert np.all(np.abs(error) < 0.001)
+    assert np.all(_volume_radii(c, r, contacts, 0.15, 0.0) - truth["radii_um"] > 0.003)
+
+
 def _truth_index(pairs, truth):
     lookup = {tuple(p): k for k, p in enumerate(np.sort(truth["contacts"], axis=1))}
     return np.array([lookup[tuple(p)] for p in np.sort(pairs, axis=1)])
@@ -442,17 +462,24 @@ def _truth_index(pairs, truth):
 def test_film_is_judged_on_the_final_droplets_only(monkeypatch, small_pair_stack):
     """The facet measurements that feed the polish run without the film alternation (before
     that polish the facets' tails have pulled the droplets together and the gaps beside the
-    facets read as a film that is not there); the measurements of the final droplets run it."""
+    facets read as a film that is not there); the measurements of the final droplets run it.
+    A stack without a film is not polished with one."""
     import emulsion_fit.pipeline as pipeline
 
     modes = []
-    measure = pipeline._measure
+    films = []
+    measure, polish = pipeline._measure, pipeline.polish_exact
 
     def spy(*args, film=None, **kwargs):
         modes.append(None if film is None else film.get("mode"))
         return measure(*args, film=film, **kwargs)
 
+    def polish_spy(*args, film_um=0.0, **kwargs):
+        films.append(film_um)
+        return polish(*args, film_um=film_um, **kwargs)
+
     monkeypatch.setattr(pipeline, "_measure", spy)
+    monkeypatch.setattr(pipeline, "polish_exact", polish_spy)
     stack, _truth = small_pair_stack
     try:
         pipeline.fit_stack(stack, progress=False, n_sweeps=2, min_contacts=1, n_bootstrap=50)
@@ -461,6 +488,7 @@ def test_film_is_judged_on_the_final_droplets_only(monkeypatch, small_pair_stack
     first_auto = modes.index("auto")
     assert first_auto > 0 and set(modes[:first_auto]) == {"off"}
     assert set(modes[first_auto:]) == {"auto"}
+    assert len(films) >= 2 and set(films) == {0.0}
 
 
 def test_dim_facets_are_calibrated_from_fainter_shapes_first():
