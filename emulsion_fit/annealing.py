@@ -831,8 +831,8 @@ def polish_exact(
     image = stack.image.astype(np.float64)
     if film_um > 0 and facet_pairs is not None and len(facet_pairs):
         # the faces' grey rests on the film's model more than on the spheres: fit the spheres
-        # to their free surfaces. With those voxels in, the steps won back ~15 % of the
-        # spheres' error per iteration (0.05 um to 0.019 um in 9); without, 0.028 to 0.006 um
+        # to their free surfaces. On the grid's film row, with those voxels in, 9 steps took
+        # the radii's error from -0.050 to -0.019 um; with them out, from -0.028 to -0.006 um
         film = render_film(
             stack.shape,
             vox,
