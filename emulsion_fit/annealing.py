@@ -829,22 +829,8 @@ def polish_exact(
         )
     )
     image = stack.image.astype(np.float64)
-    if film_um > 0 and facet_pairs is not None and len(facet_pairs):
-        # the faces' grey rests on the film's model more than on the spheres: fit the spheres
-        # to their free surfaces. On the grid's film row, with those voxels in, 9 steps took
-        # the radii's error from -0.050 to -0.019 um; with them out, from -0.028 to -0.006 um
-        film = render_film(
-            stack.shape,
-            vox,
-            stack.psf_sigma_um,
-            params[:, :3],
-            params[:, 3],
-            np.asarray(facet_pairs, int),
-            facet_areas_um2,
-            film_um,
-        )
-        weight = (weight.astype(bool) & (film < FILM_POLISH_MASK)).astype(np.uint8)
     w = weight.astype(bool)
+    masked = False
     history = []
     for _ in range(n_iterations + 1):
         occ = render_image_model(
@@ -877,7 +863,7 @@ def polish_exact(
                 stack.shape, vox, stack.psf_sigma_um, pts, nrm, facet_areas_um2, facet_thickness_um
             ).astype(np.float64)
             if film_um > 0:
-                occ -= render_film(
+                film = render_film(
                     stack.shape,
                     vox,
                     stack.psf_sigma_um,
@@ -887,6 +873,15 @@ def polish_exact(
                     facet_areas_um2,
                     film_um,
                 )
+                occ -= film
+                if not masked:
+                    # the faces' grey rests on the film's model more than on the spheres: fit
+                    # the spheres to their free surfaces. On the grid's film row, with those
+                    # voxels in, 9 steps took the radii's error from -0.050 to -0.019 um; with
+                    # them out, from -0.028 to -0.006 um
+                    weight = (weight.astype(bool) & (film < FILM_POLISH_MASK)).astype(np.uint8)
+                    w = weight.astype(bool)
+                    masked = True
         # model = bg + k occ + (I_facet - bg - k) F is linear in (bg, k): fit them with the facets
         # in place, otherwise the facets' tails inflate the droplet level and every droplet shrinks
         A = np.vstack([1.0 - fac[w], occ[w] - fac[w]]).T
