@@ -648,40 +648,6 @@ def _calibrate_facets(
     return droplet + cal.sheet_grey_um / thickness
 
 
-def _film_or_rim(stack, centres, radii, weight, film_model, measure):
-    """Which explains the faces' darkness, a film or rounded contact lines.
-
-    The two darken the same band about each face and the templates cannot be fitted together
-    (whichever is estimated first takes the other's darkness), but they are not the same
-    shape: the film covers the face outside the facet, the rim a band at the contact line.
-    ``film_model`` is the final measurement's image model (film alone); the rim is estimated
-    on the same droplets (``measure``: ``_measure``'s keywords), then the film with it, and
-    the squared residuals in the contacts' cylinders are compared. Measured (grey^2): on the
-    grid's film row (film and rounding 0.15 um) 1.83e7 with the film against 2.03e7 with the
-    rim first; on its faint row (no film, rounding 0.15 um) 2.8634e7 against 2.8607e7.
-    """
-    from .contacts import facet_cylinder_mask
-
-    rim = {"mode": "auto", "k_um": 0.0}
-    _, _, rim_model = _measure(
-        stack, centres, radii, weight, **dict(measure, rim=rim, film={"mode": "auto"})
-    )
-    cylinders = _rendered(
-        measure.get("renders"),
-        ("cylinders",) + _droplets_key(stack, centres, radii),
-        lambda: facet_cylinder_mask(stack, centres, radii),
-    )
-    image = stack.image[cylinders].astype(np.float64)
-    rss_film = float(np.sum((image - film_model[cylinders]) ** 2))
-    rss_rim = float(np.sum((image - rim_model[cylinders]) ** 2))
-    return dict(
-        model="film" if rss_film < rss_rim else "rim",
-        rss_film_grey2=rss_film,
-        rss_rim_grey2=rss_rim,
-        rim_k_um=float(rim["k_um"]),
-    )
-
-
 def _rim_check(
     stack, centres, radii, weight, measure, contacts, selected, fit, radius, fit_kw, film_um
 ):
@@ -894,15 +860,6 @@ def fit_stack(stack, progress=True, **options):
     times["contacts_after_s"] = time.perf_counter() - t
     film = calibration["film"]
     film_um = film["thickness_um"] if film.get("applied") else 0.0
-    if film_um > 0:
-        t = time.perf_counter()
-        film_kw = dict(
-            {k: v for k, v in measure.items() if k != "film_mode"}, facet_grey=facet_grey
-        )
-        film["selection"] = _film_or_rim(stack, c1, r1, res.weight, image_model, film_kw)
-        times["contacts_after_s"] += time.perf_counter() - t
-        if film["selection"]["model"] != "film":
-            film_um = 0.0  # the faces' darkness is the contact lines' rounding: no film polish
     if film_um > 0 and opt["polish_iterations"] > 0:
         # the film darkens every face, and the polish, which had not seen it, shrank the
         # spheres (0.05 um on a 0.15 um film): polish again with it in the model, measure

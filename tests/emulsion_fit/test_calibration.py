@@ -434,27 +434,6 @@ def test_polish_with_the_film_keeps_the_true_spheres():
     assert abs(xi_error(0.15)) < 0.004
 
 
-@pytest.mark.parametrize(
-    "film, shape, expected",
-    [(True, "truncated_spheres", "film"), (False, "volume_conserving", "rim")],
-)
-def test_film_or_rim_chooses_what_the_phantom_drew(film, shape, expected):
-    """A film and rounded contact lines darken the same band of a face, and the film template
-    reads some of a rounding (0.013 um on these pairs). The residual in the cylinders tells
-    them apart: pairs under a 0.15 um film (sharp edges) are explained by the film, pairs
-    rounded over 0.15 um without a film by the rim (k ~ 0.14 um)."""
-    from emulsion_fit.pipeline import _film_or_rim, _measure
-
-    stack, c, r, _truth = _pairs_stack(film=film, shape=shape)
-    kw = dict(noise=5.0, facet_grey=205.0, facet_thickness_um=0.3 * GAUSS_FWHM_INTEGRAL)
-    weight = np.ones(stack.shape, np.uint8)
-    _con, _levels, model = _measure(stack, c, r, weight, film={"mode": "auto"}, **kw)
-    choice = _film_or_rim(stack, c, r, weight, model, dict(kw, renders={}))
-    assert choice["model"] == expected
-    if expected == "rim":
-        assert choice["rim_k_um"] == pytest.approx(0.15, abs=0.03)
-
-
 def test_volume_radii_take_off_the_film():
     """A volume-conserving droplet under a film lacks half of each face's slab outside the
     facet; its free surface bulges to keep the volume. From the phantom's free-surface spheres
