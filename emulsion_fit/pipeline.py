@@ -164,6 +164,13 @@ def _sigma_xi(contacts, cov):
 
 #: the polish with a film in the model runs this many times ``polish_iterations``
 FILM_POLISH_ITERATIONS = 3
+#: a film is polished with, and taken off the volume radii, only where it takes away at
+#: least this share of the squared residual in the contacts' cylinders: a film that is there
+#: darkens every face (0.33-0.39 on the grid's uniform-facet film rows, 0.08-0.15 under
+#: soft-edged and graded facets, but 0.013 on one soft-edged row); one that reads rounded
+#: contact lines' or a PSF error's darkness takes 0.002-0.04 (measured), and polishing with
+#: it cost b up to +0.15
+FILM_POLISH_MIN_EXPLAINED = 0.05
 #: film template: continuous phase of this thickness on the faces outside the facets (um)
 FILM_NOMINAL_THICKNESS_UM = 0.1
 #: smallest film put into the model, in units of the nominal thickness (5 nm)
@@ -464,6 +471,10 @@ def _measure(
                 stack, centres, radii, con, contrast, darkness * FILM_NOMINAL_THICKNESS_UM, renders
             )
 
+        def rss(image_model):
+            return float(np.sum((stack.image[cylinders] - image_model[cylinders]) ** 2))
+
+        rss_without = rss(image_model)
         # each step is a projection with the facets held: a few alternations converge
         for _ in range(4):
             resid = stack.image.astype(np.float32) - image_model
@@ -479,6 +490,8 @@ def _measure(
             se=float(se),
             applied=bool(total > 0),
             thickness_um=float(total * FILM_NOMINAL_THICKNESS_UM),
+            # share of the squared residual in the contacts' cylinders the film takes away
+            explained=1.0 - rss(image_model) / rss_without if rss_without > 0 else 0.0,
         )
     return con, (float(bg), float(contrast)), image_model
 
@@ -860,6 +873,8 @@ def fit_stack(stack, progress=True, **options):
     times["contacts_after_s"] = time.perf_counter() - t
     film = calibration["film"]
     film_um = film["thickness_um"] if film.get("applied") else 0.0
+    if film.get("explained", 0.0) < FILM_POLISH_MIN_EXPLAINED:
+        film_um = 0.0  # darkness of something else (rounded contact lines, a PSF error)
     if film_um > 0 and opt["polish_iterations"] > 0:
         # the film darkens every face, and the polish, which had not seen it, shrank the
         # spheres (0.05 um on a 0.15 um film): polish again with it in the model, measure

@@ -434,6 +434,20 @@ def test_polish_with_the_film_keeps_the_true_spheres():
     assert abs(xi_error(0.15)) < 0.004
 
 
+@pytest.mark.parametrize("film, shape", [(True, "truncated_spheres"), (False, "volume_conserving")])
+def test_only_a_film_that_is_there_is_polished_with(film, shape):
+    """The film template also reads the rounded contact lines' darkness (0.013 um on pairs
+    rounded over 0.15 um, no film), but that film takes away 0.2 % of the squared residual in
+    the cylinders, a real one (0.15 um) 8 %: only the second is polished with."""
+    from emulsion_fit.pipeline import FILM_POLISH_MIN_EXPLAINED
+
+    stack, c, r, _truth = _pairs_stack(film=film, shape=shape)
+    record = {"mode": "auto"}
+    _measure_pairs(stack, c, r, 205.0, film=record)
+    assert record["applied"]
+    assert (record["explained"] >= FILM_POLISH_MIN_EXPLAINED) == film
+
+
 def test_volume_radii_take_off_the_film():
     """A volume-conserving droplet under a film lacks half of each face's slab outside the
     facet; its free surface bulges to keep the volume. From the phantom's free-surface spheres
