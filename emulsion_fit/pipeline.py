@@ -127,6 +127,11 @@ def _volume_radii(centres, radii, contacts, rim_um, film_um):
     return volume_equivalent_radii(centres, radii, rim_um=rim_um, removed_um3=removed)
 
 
+def _applied_film_um(film):
+    """Thickness (um) of the film a measurement put into the model; 0 if none."""
+    return film["thickness_um"] if film.get("applied") else 0.0
+
+
 def _select(contacts, opt, extra=None):
     """Contacts that enter the fit.
 
@@ -819,6 +824,26 @@ def fit_stack(stack, progress=True, **options):
     t = time.perf_counter()
     polish_hist = []
     c1, r1 = res.centres_um, res.radii_um
+
+    def polish_with_facets(centres, radii, pairs, areas, n_iterations, film_um=0.0):
+        """The polish with the measured facets (and a film ``film_um`` thick) in the model,
+        at the current facet grey level and rim."""
+        return polish_exact(
+            stack,
+            centres,
+            radii,
+            res.weight,
+            n_iterations=n_iterations,
+            facet_pairs=pairs,
+            facet_areas_um2=areas,
+            facet_grey=facet_grey,
+            facet_thickness_um=thickness,
+            return_covariance=True,
+            rim_um=calibration["rim"]["k_um"],
+            noise_grey=levels.noise,
+            film_um=film_um,
+        )
+
     cov = None
     bias = 0.0
     if opt["polish_iterations"] > 0:
@@ -847,19 +872,8 @@ def fit_stack(stack, progress=True, **options):
                 estimate_facets,
             )
             ok = prov.area_mea_um2 > 0
-            c1, r1, h, cov = polish_exact(
-                stack,
-                c1,
-                r1,
-                res.weight,
-                n_iterations=opt["polish_iterations"],
-                facet_pairs=prov.pairs[ok],
-                facet_areas_um2=prov.area_mea_um2[ok],
-                facet_grey=facet_grey,
-                facet_thickness_um=thickness,
-                return_covariance=True,
-                rim_um=calibration["rim"]["k_um"],
-                noise_grey=levels.noise,
+            c1, r1, h, cov = polish_with_facets(
+                c1, r1, prov.pairs[ok], prov.area_mea_um2[ok], opt["polish_iterations"]
             )
             polish_hist += h
     elif opt["correct_radius_bias"]:
@@ -872,7 +886,7 @@ def fit_stack(stack, progress=True, **options):
     )
     times["contacts_after_s"] = time.perf_counter() - t
     film = calibration["film"]
-    film_um = film["thickness_um"] if film.get("applied") else 0.0
+    film_um = _applied_film_um(film)
     if film.get("explained", 0.0) < FILM_POLISH_MIN_EXPLAINED:
         film_um = 0.0  # darkness of something else (rounded contact lines, a PSF error)
     if film_um > 0 and opt["polish_iterations"] > 0:
@@ -880,20 +894,13 @@ def fit_stack(stack, progress=True, **options):
         # spheres (0.05 um on a 0.15 um film): polish again with it in the model, measure
         # again. Three times the iterations: 3 left 0.011 um of that, 9 0.006 (measured)
         t = time.perf_counter()
-        c1, r1, h, cov = polish_exact(
-            stack,
+        c1, r1, h, cov = polish_with_facets(
             c1,
             r1,
-            res.weight,
-            n_iterations=FILM_POLISH_ITERATIONS * opt["polish_iterations"],
-            facet_pairs=after.pairs,
-            facet_areas_um2=np.clip(after.area_mea_um2, 0, None),
-            facet_grey=facet_grey,
-            facet_thickness_um=thickness,
-            return_covariance=True,
-            rim_um=calibration["rim"]["k_um"],
-            noise_grey=levels.noise,
-            film_um=film_um,
+            after.pairs,
+            np.clip(after.area_mea_um2, 0, None),
+            FILM_POLISH_ITERATIONS * opt["polish_iterations"],
+            film_um,
         )
         polish_hist += h
         film["polished_with_um"] = film_um
@@ -902,7 +909,7 @@ def fit_stack(stack, progress=True, **options):
         after, levels_after, image_model, facet_grey = _measure_calibrated(
             stack, c1, r1, res.weight, facet_grey, measure, calibration, estimate_facets
         )
-        film_um = film["thickness_um"] if film.get("applied") else 0.0
+        film_um = _applied_film_um(film)
         times["contacts_after_s"] += time.perf_counter() - t
     t = time.perf_counter()
     if not estimate_facets:
