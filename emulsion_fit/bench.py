@@ -14,6 +14,7 @@ import numpy as np
 from dem.host import cpu_model
 
 from . import StackError, __version__
+from .stack_io import DEFAULT_PSF_SIGMA_UM
 
 #: (label, synth overrides, fit overrides); the first row is the default configuration
 ROWS = [
@@ -200,8 +201,10 @@ def render_condition(c, box_length_um):
         from .synth import synthesize
 
         stack, truth, _ = synthesize(**common)
-    # the analysis is not told the PSF: a file attribute would only be compared with it
+    # the analysis is not told the PSF: a file attribute would only be compared with it, and
+    # the estimate starts from the format's default, as on a file that states none
     stack.attrs["psf_sigma_um_source"] = "default"
+    stack.psf_sigma_um = np.array(DEFAULT_PSF_SIGMA_UM)
     return stack, truth
 
 

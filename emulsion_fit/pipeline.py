@@ -560,31 +560,6 @@ def _calibrate_psf(stack, levels, centres_um, radii_um, opt):
     return stack, record, est.centres_um, est.radii_um
 
 
-def _refine_psf(stack, levels, anneal_result, record, opt):
-    """Second PSF estimate, from the annealed droplets; the first one stays in the record."""
-    from .calibration import NoiseModel
-    from .contacts import facet_cylinder_mask
-
-    nm = record["noise_model"]
-    c, r = anneal_result.centres_um, anneal_result.radii_um
-    # facets' blurred tails reach past the bright voxels the weights leave out
-    weight = anneal_result.weight.astype(bool) & ~facet_cylinder_mask(stack, c, r)
-    est = estimate_psf(
-        stack,
-        c,
-        r,
-        levels,
-        weight,
-        NoiseModel(nm["gain"], nm["offset_grey2"], nm["n_voxels"]),
-        initial_sigma_um=stack.psf_sigma_um,
-        seed=opt["seed"],
-    )
-    record["psf_fit_detected"] = record["psf_fit"]
-    record["psf_fit"] = est.summary()
-    record["psf_sigma_um"] = est.summary()["psf_sigma_um"]
-    return dataclasses.replace(stack, psf_sigma_um=est.psf_sigma_um)
-
-
 def _facet_start(opt):
     """Facet grey level and thickness to measure with: given, or the start of the calibration."""
     grey = opt["facet_grey"] if opt["facet_grey"] is not None else FACET_GREY_START
@@ -814,11 +789,6 @@ def fit_stack(stack, progress=True, **options):
         progress=progress,
     )
     times["annealing_s"] = res.wall_time_s
-    if calibration["psf_source"] == "estimated":
-        # the annealed droplets are better starts than the detected ones: refit the PSF on them
-        t = time.perf_counter()
-        stack = _refine_psf(stack, levels, res, calibration, opt)
-        times["psf_s"] += time.perf_counter() - t
     # Gauss-Newton polish against the exact forward model, first spheres only, then with the
     # measured facets in the model (their blurred tails otherwise pull the droplets together)
     t = time.perf_counter()
