@@ -112,23 +112,11 @@ def test_robustness_stacks_do_not_tell_the_psf():
     """The grid's stacks carry the format's default PSF, as a file that states none: the
     estimate starts from it, not from the truth. Started from the truth, seed 2's strongly
     blurred synth row 5 read b +0.026; from the default, +0.143 (109 contacts)."""
-    from emulsion_fit.bench import render_condition
+    from emulsion_fit.bench import render_condition, robustness_conditions
     from emulsion_fit.stack_io import DEFAULT_PSF_SIGMA_UM
 
-    condition = dict(
-        generator="synth",
-        seed=1,
-        psf_sigma_z_um=0.65,
-        psf_sigma_xy_um=0.21,
-        voxel_z_um=0.3,
-        voxel_xy_um=0.3,
-        background_grey=41.0,
-        droplet_grey=83.0,
-        facet_grey=192.0,
-        facet_thickness_um=0.46,
-        area_exponent=0.73,
-        area_prefactor=2.84,
-    )
+    condition = robustness_conditions(1, seed=1)[0]
+    assert condition["psf_sigma_xy_um"] != DEFAULT_PSF_SIGMA_UM[1]
     stack, _ = render_condition(condition, 16.0)
     assert stack.attrs["psf_sigma_um_source"] == "default"
     np.testing.assert_array_equal(stack.psf_sigma_um, DEFAULT_PSF_SIGMA_UM)
