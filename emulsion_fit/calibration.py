@@ -65,8 +65,13 @@ class PSFEstimate:
         spheres blurred by a Gaussian explain the free surfaces.
     n_voxels, n_droplets : int
         Free-surface voxels and droplets that entered the fit.
+    n_droplets_held : int
+        Droplets the fit would have moved beyond :data:`EDGE_FIT_TRUST` of their radius from
+        the start (caps cut by the border, whose visible patch a far larger or displaced
+        sphere fits as well): held at the start and left out of the fit.
     centres_um, radii_um : ndarray
-        Droplets refined by the same fit (all of them; those without free surface unchanged).
+        Droplets refined by the same fit (all of them; those without free surface, and the
+        held ones, unchanged).
     """
 
     psf_sigma_um: np.ndarray
@@ -78,6 +83,7 @@ class PSFEstimate:
     n_droplets: int
     centres_um: np.ndarray
     radii_um: np.ndarray
+    n_droplets_held: int = 0
 
     def summary(self):
         d = asdict(self)
@@ -248,6 +254,11 @@ def edge_voxels(stack, centres_um, radii_um, weight, sigma_um, width=2.5):
     return flat, owner.reshape(-1)[flat]
 
 
+#: largest move of a droplet's centre or radius, as a fraction of its radius, that the edge fit
+#: may make from the start (the detection is within a few per cent where it sees the droplet)
+EDGE_FIT_TRUST = 0.1
+
+
 def estimate_psf(
     stack,
     centres_um,
@@ -295,8 +306,9 @@ def estimate_psf(
         With fewer than 3 droplets that show a free surface.
     """
     where = stack.path or "<memory>"
-    c = np.asarray(centres_um, float)
-    r = np.asarray(radii_um, float)
+    c0 = np.asarray(centres_um, float)
+    r0 = np.asarray(radii_um, float)
+    c, r = c0.copy(), r0.copy()
     if len(r) < 3:
         raise StackError(
             f"{where}: {len(r)} droplets; the PSF cannot be estimated from the image, give it "
@@ -304,6 +316,7 @@ def estimate_psf(
         )
     sig = np.asarray(initial_sigma_um, float)
     bg, contrast = levels.background, levels.droplet - levels.background
+    held = np.zeros(len(r), bool)
     # the voxels that depend on one droplet only are chosen with the current PSF: iterate
     # until the estimate no longer changes the selection
     for _round in range(max_rounds):
@@ -321,6 +334,7 @@ def estimate_psf(
                     voxels_per_droplet,
                     min_voxels_per_droplet,
                     seed,
+                    held,
                 )
                 break
             except StackError:
@@ -329,10 +343,21 @@ def estimate_psf(
                     raise
                 sig = 0.7 * sig
         change = np.max(np.abs(est.psf_sigma_um / sig - 1))
+        # a cap cut by the border shows a patch that a far larger or displaced sphere fits as
+        # well: such a refit is a runaway (on a dense sigma_z 0.65 um stack, a 5.3 um cap
+        # went to a 13 um sphere 9 um inside, which the annealing then kept); hold those at
+        # the start, outside the fit, and fit again
+        runaway = ~held & (
+            (np.abs(est.radii_um - r0) > EDGE_FIT_TRUST * r0)
+            | (np.linalg.norm(est.centres_um - c0, axis=1) > EDGE_FIT_TRUST * r0)
+        )
+        held |= runaway
         sig, c, r = est.psf_sigma_um, est.centres_um, est.radii_um
+        c[held], r[held] = c0[held], r0[held]
         bg, contrast = est.background_grey, est.droplet_grey - est.background_grey
-        if change < tolerance:
+        if change < tolerance and not runaway.any():
             break
+    est.centres_um, est.radii_um, est.n_droplets_held = c, r, int(held.sum())
     est.rounds = _round + 1
     return est
 
@@ -349,16 +374,18 @@ def _fit_edges(
     voxels_per_droplet,
     min_voxels_per_droplet,
     seed,
+    held,
     max_trim_rounds=2,
 ):
-    """One joint fit on the single-droplet edge voxels selected with the PSF ``sig0``; surface
-    patches the model does not explain are left out and the fit repeated (``max_trim_rounds``)."""
+    """One joint fit on the single-droplet edge voxels selected with the PSF ``sig0``, the
+    ``held`` droplets left out; surface patches the model does not explain are left out and
+    the fit repeated (``max_trim_rounds``)."""
     where = stack.path or "<memory>"
     nd = len(r0)
     # a margin: the voxels must cover the edge of the true PSF, not only of the guess
     flat, owner = edge_voxels(stack, c0, r0, weight, 1.25 * sig0)
     per = np.bincount(owner, minlength=nd)
-    used = np.flatnonzero(per >= min_voxels_per_droplet)
+    used = np.flatnonzero((per >= min_voxels_per_droplet) & ~held)
     if len(used) < 3:
         raise StackError(
             f"{where}: only {len(used)} droplets show a free surface (>= "
