@@ -250,7 +250,13 @@ def _calibration_lines(cal):
     if film.get("mode") == "auto" and "thickness_um" in film:
         out.append(
             f"film of continuous phase {film['thickness_um']:.3f} um (estimated; "
-            f"{'modelled' if film.get('applied') else 'none seen'}"
+            + (
+                "modelled"
+                if film.get("applied")
+                else "not modelled: it does not lower the residual"
+                if film["thickness_um"] > 0
+                else "none seen"
+            )
             + (
                 f"; droplets polished again with {film['polished_with_um']:.3f} um)"
                 if "polished_with_um" in film

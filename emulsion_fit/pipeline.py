@@ -480,6 +480,7 @@ def _measure(
             return float(np.sum((stack.image[cylinders] - image_model[cylinders]) ** 2))
 
         rss_without = rss(image_model)
+        without = con, image_model
         # each step is a projection with the facets held: a few alternations converge
         for _ in range(4):
             resid = stack.image.astype(np.float32) - image_model
@@ -490,13 +491,20 @@ def _measure(
                 break
             total += step
             con, image_model = areas(model + total * template(total))
+        # share of the squared residual in the contacts' cylinders the film takes away
+        explained = 1.0 - rss(image_model) / rss_without if rss_without > 0 else 0.0
+        if total > 0 and explained <= 0:
+            # each step lowered the residual with the facets held, yet with the areas
+            # measured again the fit is worse: the film template is taking up a misfit of
+            # the facets' (on three synth grid rows, which have no film, a too-wide
+            # lateral PSF: 0.012-0.045 um read, b 0.02-0.044 too high)
+            con, image_model = without
         film.update(
             darkness=float(total),
             se=float(se),
-            applied=bool(total > 0),
+            applied=bool(total > 0 and explained > 0),
             thickness_um=float(total * FILM_NOMINAL_THICKNESS_UM),
-            # share of the squared residual in the contacts' cylinders the film takes away
-            explained=1.0 - rss(image_model) / rss_without if rss_without > 0 else 0.0,
+            explained=explained,
         )
     return con, (float(bg), float(contrast)), image_model
 

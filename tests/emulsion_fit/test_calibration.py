@@ -122,6 +122,36 @@ def test_robustness_stacks_do_not_tell_the_psf():
     np.testing.assert_array_equal(stack.psf_sigma_um, DEFAULT_PSF_SIGMA_UM)
 
 
+def test_edge_fit_keeps_the_droplets_the_detection_found():
+    """A cap cut by the border shows a patch that a far larger or displaced sphere fits as
+    well. On this dense, strongly blurred grid stack (sigma_z 0.65 um) the edge fit sent a
+    detected 5 um cap to a 13 um sphere; on the 32 um stack such runaways wrecked 20 of the
+    72 interior droplets in the annealing that starts from them. Droplets the fit would move
+    beyond ``EDGE_FIT_TRUST`` of R are held at their detection, outside the fit."""
+    from scipy.spatial import cKDTree
+
+    from emulsion_fit.bench import render_condition, robustness_conditions
+    from emulsion_fit.detection import detect_droplets, estimate_grey_levels
+    from emulsion_fit.pipeline import DEFAULT_OPTIONS, _calibrate_psf
+
+    condition = next(
+        c for c in robustness_conditions(4, seed=1) if c["generator"] == "synth" and c["seed"] == 1
+    )
+    stack, truth = render_condition(condition, 16.0)
+    true_c, true_r = truth["centres_um"], truth["sphere_radii_um"]
+    levels = estimate_grey_levels(stack)
+    drops = detect_droplets(stack, levels)
+    _, record, centres, radii = _calibrate_psf(
+        stack, levels, drops.centres_um, drops.radii_um, dict(DEFAULT_OPTIONS)
+    )
+    dist, j = cKDTree(true_c).query(drops.centres_um)
+    found = (dist < 0.3) & (np.abs(drops.radii_um - true_r[j]) < 0.05 * true_r[j])
+    assert found.sum() >= 15
+    assert np.all(np.linalg.norm(centres[found] - true_c[j[found]], axis=1) < 0.5)
+    assert radii.max() < 1.5 * true_r.max()
+    assert record["psf_fit"]["n_droplets_held"] > 0
+
+
 def test_edge_voxels_of_a_droplet_centred_on_a_voxel_centre():
     """A detected centre exactly on a voxel centre has no radial direction there (it raised
     ZeroDivisionError on a robustness stack); the shell is the same as one a hair away."""
@@ -390,6 +420,25 @@ def test_film_detected_and_modelled_only_when_present():
     # the phantom's film is 0.15 um of continuous phase
     assert on[0]["thickness_um"] == pytest.approx(0.15, rel=0.4)
     assert on[1] == pytest.approx(1.0, abs=0.12)
+
+
+def test_a_film_that_worsens_the_fit_is_not_modelled(monkeypatch):
+    """Each film step is a projection with the facets held; a film that makes the fit in the
+    contacts' cylinders worse once the areas are measured again is taking up a misfit of the
+    facets (read on three synth grid rows, which have no film, with b 0.02-0.044 too high).
+    A step claimed on a stack without a film is not modelled and leaves the areas alone."""
+    from emulsion_fit import pipeline
+
+    stack, c, r, _truth = _pairs_stack(film=False)
+    plain, _levels, _model = _measure_pairs(stack, c, r, 205.0)
+    steps = iter([(0.3, 0.01)])
+    monkeypatch.setattr(pipeline, "_film_step", lambda *a: next(steps, (0.0, 0.01)))
+    record = {"mode": "auto"}
+    con, _levels, _model = _measure_pairs(stack, c, r, 205.0, film=record)
+    assert record["darkness"] == pytest.approx(0.3)
+    assert record["explained"] < 0
+    assert not record["applied"]
+    np.testing.assert_allclose(con.area_mea_um2, plain.area_mea_um2)
 
 
 def test_film_thickness_follows_the_slab_cut_from_the_spheres_union():
