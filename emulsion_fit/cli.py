@@ -210,7 +210,7 @@ def _calibration_lines(cal):
             f"PSF estimated from {psf['n_droplets']} droplet edges: sigma_z "
             f"{psf['psf_sigma_um'][0]:.3f} +- {se[0]:.3f}, sigma_xy {psf['psf_sigma_um'][1]:.3f} "
             f"+- {se[1]:.3f} um (reduced chi^2 {psf['reduced_chi2']:.2f}"
-            f"; {psf.get('n_droplets_held', 0)} border caps held at their detection)"
+            f"; {psf.get('n_droplets_held', 0)} droplets held at their detection)"
         )
     else:
         line = f"PSF {cal.get('psf_source')}: {cal.get('psf_sigma_um')} um"

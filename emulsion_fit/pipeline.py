@@ -497,7 +497,7 @@ def _measure(
             # each step lowered the residual with the facets held, yet with the areas
             # measured again the fit is worse: the film template is taking up a misfit of
             # the facets' (on three synth grid rows, which have no film, a too-wide
-            # lateral PSF: 0.012-0.045 um read, b 0.02-0.044 too high)
+            # lateral PSF: 0.011-0.045 um read, b 0.02-0.044 too high)
             con, image_model = without
         film.update(
             darkness=float(total),
