@@ -91,6 +91,7 @@ def _fit_options(args):
         facet_thickness_um=args.facet_thickness_um,
         psf_sigma_um=tuple(args.psf_sigma) if args.psf_sigma else None,
         area_estimator=args.area_estimator,
+        matched_rounds=args.matched_rounds,
         radius_definition=args.radius,
         film=args.film,
         rim=args.rim,
@@ -518,6 +519,14 @@ def build_parser():
         default="matched",
         help="matched: integral then matched filter (default); integral: the excess "
         "brightness integral alone (no facet shape assumed)",
+    )
+    f.add_argument(
+        "--matched-rounds",
+        type=int,
+        default=2,
+        help="rounds of the matched filter's area update (default 2); under strong axial "
+        "blur (sigma_z >~ 0.6 um) 2 are not converged, each round costs one facet render "
+        "per area measurement (docs/emulsion_fit.md)",
     )
     f.add_argument(
         "--method",

@@ -46,6 +46,10 @@ DEFAULT_OPTIONS = dict(
     facet_thickness_um=None,
     psf_sigma_um=None,
     area_estimator="matched",
+    # rounds of the matched filter's update; under strong axial blur 2 are not converged
+    # (docs/emulsion_fit.md, "Border caps held": b +0.044 over the true areas' on a
+    # sigma_z 0.69 um stack, +0.012 after 24), each round one facet render per measurement
+    matched_rounds=2,
     film="auto",
     radius_definition="volume",
     method="effective_variance",
@@ -748,6 +752,10 @@ def fit_stack(stack, progress=True, **options):
             f"{where}: radius_definition={opt['radius_definition']!r}; allowed "
             f"{list(RADIUS_DEFINITIONS)}"
         )
+    if not (isinstance(opt["matched_rounds"], (int, np.integer)) and opt["matched_rounds"] >= 1):
+        raise StackError(
+            f"{where}: matched_rounds={opt['matched_rounds']!r} must be an integer >= 1"
+        )
     if opt["area_estimator"] not in AREA_ESTIMATORS:
         raise StackError(
             f"{where}: area_estimator={opt['area_estimator']!r}; allowed {list(AREA_ESTIMATORS)}"
@@ -782,7 +790,7 @@ def fit_stack(stack, progress=True, **options):
         renders={},
         noise=levels.noise,
         facet_thickness_um=thickness,
-        matched_rounds=2 if opt["area_estimator"] == "matched" else 0,
+        matched_rounds=opt["matched_rounds"] if opt["area_estimator"] == "matched" else 0,
         film_mode=opt["film"],
     )
     res = anneal(
@@ -976,7 +984,7 @@ def fit_stack(stack, progress=True, **options):
         c1,
         r1,
         res.weight,
-        **dict(final, matched_rounds=2 if other_estimator == "matched" else 0),
+        **dict(final, matched_rounds=opt["matched_rounds"] if other_estimator == "matched" else 0),
     )
     split = diagnostics.estimator_split(
         dataclasses.replace(

@@ -82,6 +82,7 @@ def test_plot_writes_two_figures(small_fit, tmp_path):
         (["fit", SMALL, "-o", "x.json", "--voxel-size", "400", "200", "200"], "voxel_size_um"),
         (["synth", "x.h5", "--volume-fraction", "2"], "volume_fraction"),
         (["fit", SMALL], "--output"),
+        (["fit", SMALL, "-o", "x.json", "--matched-rounds", "0"], "matched_rounds"),
         (["synth", "x.h5", "--box-length-um", "-3"], "box-length-um"),
     ],
 )
