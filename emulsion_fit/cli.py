@@ -523,7 +523,6 @@ def build_parser():
     f.add_argument(
         "--matched-rounds",
         type=int,
-        default=2,
         help="rounds of the matched filter's area update (default 2); under strong axial "
         "blur (sigma_z >~ 0.6 um) 2 are not converged, each round costs one facet render "
         "per area measurement (docs/emulsion_fit.md)",
