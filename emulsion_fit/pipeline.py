@@ -500,8 +500,8 @@ def _measure(
         if total > 0 and explained <= 0:
             # each step lowered the residual with the facets held, yet with the areas
             # measured again the fit is worse: the film template is taking up a misfit of
-            # the facets' (on three synth grid rows, which have no film, a too-wide
-            # lateral PSF: 0.011-0.045 um read, b 0.02-0.044 too high)
+            # the facets' (on three synth grid rows, which have no film, under strong axial
+            # blur: 0.011-0.045 um read, b 0.02-0.044 too high; with 6 matched rounds none)
             con, image_model = without
         film.update(
             darkness=float(total),
