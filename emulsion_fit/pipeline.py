@@ -716,6 +716,11 @@ def _model_checks(
     return checks, warnings
 
 
+def _matched_rounds(opt, estimator):
+    """Matched-filter rounds of an area measurement with ``estimator`` (none for the integral)."""
+    return opt["matched_rounds"] if estimator == "matched" else 0
+
+
 def fit_stack(stack, progress=True, **options):
     """Run the pipeline on a stack.
 
@@ -790,7 +795,7 @@ def fit_stack(stack, progress=True, **options):
         renders={},
         noise=levels.noise,
         facet_thickness_um=thickness,
-        matched_rounds=opt["matched_rounds"] if opt["area_estimator"] == "matched" else 0,
+        matched_rounds=_matched_rounds(opt, opt["area_estimator"]),
         film_mode=opt["film"],
     )
     res = anneal(
@@ -984,7 +989,7 @@ def fit_stack(stack, progress=True, **options):
         c1,
         r1,
         res.weight,
-        **dict(final, matched_rounds=opt["matched_rounds"] if other_estimator == "matched" else 0),
+        **dict(final, matched_rounds=_matched_rounds(opt, other_estimator)),
     )
     split = diagnostics.estimator_split(
         dataclasses.replace(
